@@ -12,3 +12,5 @@
 pub mod error;
 
 pub use error::{Error, Result};
+pub mod camera;
+pub mod points;
