@@ -14,3 +14,8 @@ pub mod error;
 pub use error::{Error, Result};
 pub mod camera;
 pub mod points;
+pub mod cubemap;
+pub mod brdf;
+pub mod ndf;
+pub mod integral;
+pub mod envmap;

@@ -1,0 +1,442 @@
+//! The trace integral of eq. 6, `L(x, t) = sum_texels f_r E (n . w) dw`, for many
+//! point-frames at once, behind one [`TraceBackend`] trait with two CPU implementations:
+//!
+//! * [`BruteForce`]: every texel of the finest cube map, the reference;
+//! * [`Prefiltered`]: the diffuse term from a prefiltered irradiance cube map, and the
+//!   specular term summed only over the NDF's footprint on the pyramid level whose texels
+//!   match the lobe's width.
+//!
+//! `afm-gpu` implements the same trait with WGSL compute shaders; the shared test suite
+//! (`tests/` and `afm-gpu`'s tests) holds every backend to the brute-force reference.
+
+use crate::brdf::{specular_geometry, Microfacet, FRESNEL_IOR};
+use crate::cubemap::{CubeGeometry, CubeMap};
+use glam::Vec3;
+use rayon::prelude::*;
+use std::f32::consts::FRAC_1_PI;
+
+/// One point-frame to evaluate: the world-space normal and the unit direction towards
+/// the camera, and the index of the point's BRDF in the material slice.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TraceQuery {
+    pub normal_world: Vec3,
+    pub view_world: Vec3,
+    pub material: u32,
+}
+
+/// Evaluates outgoing radiance for many point-frames under one environment.
+pub trait TraceBackend: Send + Sync {
+    /// A short name for logs and `result.json` (`"cpu-brute"`, `"cpu"`, `"gpu:<adapter>"`).
+    fn name(&self) -> String;
+
+    /// Outgoing radiance (eq. 6) of each query under `env`, with `materials[q.material]`.
+    fn radiance(
+        &self,
+        env: &Lighting,
+        materials: &[Microfacet],
+        queries: &[TraceQuery],
+    ) -> crate::Result<Vec<Vec3>>;
+}
+
+/// An environment prepared for evaluation: the finest map, its geometry, its dyadic
+/// pyramid (with geometry per level) and the prefiltered diffuse irradiance.
+#[derive(Clone, Debug)]
+pub struct Lighting {
+    /// Level 0 is the finest map; level `l` has `n >> l` texels per edge.
+    pub levels: Vec<CubeMap>,
+    pub geometry: Vec<CubeGeometry>,
+    /// `E_d(n) = integral E(w) max(0, n . w) dw` sampled on a cube map.
+    pub irradiance: CubeMap,
+}
+
+/// Edge length of the prefiltered irradiance map: irradiance is smooth (a cosine
+/// convolution), so 32 texels per edge with bilinear lookups are accurate to well below 1%.
+pub const IRRADIANCE_N: usize = 32;
+
+/// The pyramid level used as the source when prefiltering irradiance (n = 16 unless the
+/// map is coarser).
+const IRRADIANCE_SOURCE_N: usize = 16;
+
+impl Lighting {
+    /// Prepares `env` (its `n` must be a power of two).
+    pub fn new(env: CubeMap) -> Lighting {
+        assert!(env.n.is_power_of_two(), "cube map size must be a power of two");
+        let mut levels = vec![env];
+        while levels.last().unwrap().n > 1 {
+            let next = levels.last().unwrap().downsample();
+            levels.push(next);
+        }
+        let geometry: Vec<CubeGeometry> = levels.iter().map(|l| CubeGeometry::new(l.n)).collect();
+        let src = levels
+            .iter()
+            .position(|l| l.n <= IRRADIANCE_SOURCE_N)
+            .unwrap_or(levels.len() - 1);
+        let irradiance = irradiance_map(&levels[src], &geometry[src], IRRADIANCE_N);
+        Lighting {
+            levels,
+            geometry,
+            irradiance,
+        }
+    }
+
+    /// The finest map.
+    pub fn finest(&self) -> &CubeMap {
+        &self.levels[0]
+    }
+
+    /// Diffuse irradiance `integral E max(0, n . w) dw` around `normal_world`.
+    #[inline]
+    pub fn irradiance(&self, normal_world: Vec3) -> Vec3 {
+        self.irradiance.lookup(normal_world)
+    }
+
+    /// The coarsest pyramid level whose texels resolve a lobe feature of angular size
+    /// `width_rad`: texel edge (about `pi / (2 n)`) at most `width / 2`, so the feature
+    /// spans at least ~4 texels across in incoming directions (where lobes are twice as
+    /// wide as in half-vector space). Never coarser than 16 texels per edge, so that the
+    /// horizon, which clips rough lobes, is resolved to about 0.1 rad.
+    pub fn level_for_lambda(&self, width_rad: f32) -> usize {
+        let needed_n = (std::f32::consts::PI / width_rad.max(1e-4)).ceil() as usize;
+        let mut level = 0;
+        for (l, map) in self.levels.iter().enumerate() {
+            if map.n >= needed_n.max(16) {
+                level = l;
+            }
+        }
+        level
+    }
+}
+
+/// Brute-force irradiance map: every target texel sums the whole source map.
+pub fn irradiance_map(src: &CubeMap, src_geo: &CubeGeometry, n: usize) -> CubeMap {
+    let weighted: Vec<(Vec3, Vec3)> = src_geo
+        .direction
+        .iter()
+        .zip(&src.data)
+        .zip(&src_geo.solid_angle_sr)
+        .map(|((d, e), w)| (*d, *e * *w))
+        .collect();
+    CubeMap::from_fn(n, |nrm| {
+        weighted
+            .iter()
+            .map(|(d, ew)| *ew * nrm.dot(*d).max(0.0))
+            .sum()
+    })
+}
+
+/// Reference backend: every texel of the finest level for every query.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct BruteForce;
+
+impl BruteForce {
+    /// Outgoing radiance of one query.
+    pub fn eval_one(env: &Lighting, brdf: &Microfacet, n: Vec3, wo: Vec3) -> Vec3 {
+        let map = env.finest();
+        let geo = &env.geometry[0];
+        if n.dot(wo) <= 0.0 {
+            return Vec3::ZERO;
+        }
+        let mut acc = Vec3::ZERO;
+        for k in 0..map.len() {
+            let wi = geo.direction[k];
+            if n.dot(wi) <= 0.0 {
+                continue;
+            }
+            acc += brdf.eval_cos(n, wi, wo) * map.data[k] * geo.solid_angle_sr[k];
+        }
+        acc
+    }
+}
+
+impl TraceBackend for BruteForce {
+    fn name(&self) -> String {
+        "cpu-brute".into()
+    }
+
+    fn radiance(
+        &self,
+        env: &Lighting,
+        materials: &[Microfacet],
+        queries: &[TraceQuery],
+    ) -> crate::Result<Vec<Vec3>> {
+        check_queries(materials, queries)?;
+        Ok(queries
+            .par_iter()
+            .map(|q| {
+                Self::eval_one(env, &materials[q.material as usize], q.normal_world, q.view_world)
+            })
+            .collect())
+    }
+}
+
+/// Fast CPU backend (see the module docs).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Prefiltered;
+
+impl Prefiltered {
+    /// Specular radiance without `rho_s`: `sum_w f_s cos E dw` over the lobe's footprint.
+    ///
+    /// Microfacet lobes have a narrow core and (for GGX) long tails, so one pyramid level
+    /// cannot serve both: the footprint (incoming directions within `2 lambda` of the
+    /// mirror direction) is enumerated on a coarse level matched to `lambda`, and every
+    /// coarse texel whose centre lies within `2 core + 1 coarse texel` of the mirror
+    /// direction is replaced by its children on a fine level matched to the core width.
+    /// Coarse texels partition the sphere and so do their children, so the sum covers the
+    /// footprint exactly once.
+    pub fn specular_one(env: &Lighting, brdf: &Microfacet, n: Vec3, wo: Vec3) -> Vec3 {
+        let co = n.dot(wo);
+        if co <= 1e-4 {
+            return Vec3::ZERO;
+        }
+        let lambda = brdf.ndf.lambda_rad;
+        let core = brdf.core_rad.min(lambda);
+        // Towards grazing views the lobe is squeezed by about cos(theta_o) across the
+        // plane of incidence in incoming directions, so resolve it on finer levels.
+        let squeeze = co.max(0.15);
+        let coarse = env.level_for_lambda(lambda * squeeze);
+        let fine = env.level_for_lambda(core * squeeze).min(coarse);
+        let cmap = &env.levels[coarse];
+        let cgeo = &env.geometry[coarse];
+        let fmap = &env.levels[fine];
+        let fgeo = &env.geometry[fine];
+        let factor = cmap.n.max(1);
+        let factor = fmap.n / factor;
+        let r = (2.0 * co * n - wo).normalize();
+        let ctexel = std::f32::consts::FRAC_PI_2 / cmap.n as f32;
+        // Half vectors within lambda of n give incoming directions within 2 lambda of r;
+        // a texel diagonal more keeps texels whose centre is just outside.
+        let cone = (2.0 * lambda + 1.5 * ctexel).min(std::f32::consts::PI);
+        let cos_inner = if factor > 1 {
+            (2.0 * core + 1.5 * ctexel).min(std::f32::consts::PI).cos()
+        } else {
+            2.0 // never descend when both levels are the same
+        };
+        let mut acc = Vec3::ZERO;
+        let mut add = |wi: Vec3, e: Vec3, sa: f32| {
+            if let Some((theta_h, gf)) = specular_geometry(&brdf.shadow, n, wi, wo, FRESNEL_IOR) {
+                let d = brdf.ndf.eval(theta_h);
+                if d > 0.0 {
+                    acc += e * (d * gf * sa);
+                }
+            }
+        };
+        let cn = cmap.n;
+        cgeo.for_each_in_cone(r, cone, |k| {
+            let wi = cgeo.direction[k];
+            if wi.dot(r) >= cos_inner {
+                let face = k / (cn * cn);
+                let j = (k / cn) % cn;
+                let i = k % cn;
+                for b in 0..factor {
+                    for a in 0..factor {
+                        let kf = fmap.index(face, i * factor + a, j * factor + b);
+                        add(fgeo.direction[kf], fmap.data[kf], fgeo.solid_angle_sr[kf]);
+                    }
+                }
+            } else {
+                add(wi, cmap.data[k], cgeo.solid_angle_sr[k]);
+            }
+        });
+        acc
+    }
+
+    /// Outgoing radiance of one query.
+    pub fn eval_one(env: &Lighting, brdf: &Microfacet, n: Vec3, wo: Vec3) -> Vec3 {
+        if n.dot(wo) <= 0.0 {
+            return Vec3::ZERO;
+        }
+        let diffuse = brdf.rho_d * FRAC_1_PI * env.irradiance(n);
+        if brdf.rho_s == Vec3::ZERO {
+            return diffuse;
+        }
+        diffuse + brdf.rho_s * Self::specular_one(env, brdf, n, wo)
+    }
+}
+
+impl TraceBackend for Prefiltered {
+    fn name(&self) -> String {
+        "cpu".into()
+    }
+
+    fn radiance(
+        &self,
+        env: &Lighting,
+        materials: &[Microfacet],
+        queries: &[TraceQuery],
+    ) -> crate::Result<Vec<Vec3>> {
+        check_queries(materials, queries)?;
+        Ok(queries
+            .par_iter()
+            .map(|q| {
+                Self::eval_one(env, &materials[q.material as usize], q.normal_world, q.view_world)
+            })
+            .collect())
+    }
+}
+
+fn check_queries(materials: &[Microfacet], queries: &[TraceQuery]) -> crate::Result<()> {
+    if let Some(q) = queries
+        .iter()
+        .find(|q| q.material as usize >= materials.len())
+    {
+        return Err(crate::Error::invalid(format!(
+            "trace query names material {} but only {} materials were given",
+            q.material,
+            materials.len()
+        )));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ndf::TabulatedNdf;
+
+    fn rng(seed: &mut u64) -> f32 {
+        *seed ^= *seed << 13;
+        *seed ^= *seed >> 7;
+        *seed ^= *seed << 17;
+        (*seed >> 11) as f32 / (1u64 << 53) as f32
+    }
+
+    fn unit(seed: &mut u64) -> Vec3 {
+        loop {
+            let v = Vec3::new(rng(seed), rng(seed), rng(seed)) * 2.0 - 1.0;
+            let l = v.length();
+            if l > 0.1 && l <= 1.0 {
+                return v / l;
+            }
+        }
+    }
+
+    /// A lighting environment with sharp-edged lights and a smooth sky, band-limited
+    /// enough for a 64-texel map.
+    fn test_env(n: usize) -> CubeMap {
+        CubeMap::from_fn_supersampled(n, 4, |d| {
+            let sky = Vec3::new(0.3, 0.4, 0.6) * (0.5 + 0.5 * d.y.max(0.0));
+            let ground = Vec3::new(0.2, 0.15, 0.1) * (d.y < 0.0) as u8 as f32;
+            let window = if d.x > 0.6 && d.y.abs() < 0.3 && d.z.abs() < 0.4 {
+                Vec3::splat(8.0)
+            } else {
+                Vec3::ZERO
+            };
+            sky + ground + window
+        })
+    }
+
+    #[test]
+    fn lambertian_sphere_under_constant_environment_has_radiance_rho_d_times_e() {
+        // Irradiance from a constant environment E is pi E, so L = rho_d E exactly.
+        let e = Vec3::new(0.7, 1.3, 2.1);
+        let env = Lighting::new(CubeMap::constant(32, e));
+        let rho = Vec3::new(0.2, 0.5, 0.8);
+        let mats = [Microfacet::lambertian(rho)];
+        let mut seed = 3;
+        let queries: Vec<TraceQuery> = (0..200)
+            .map(|_| {
+                let n = unit(&mut seed);
+                let mut v = unit(&mut seed);
+                if v.dot(n) < 0.05 {
+                    v = (v + n * 2.0).normalize();
+                }
+                TraceQuery {
+                    normal_world: n,
+                    view_world: v,
+                    material: 0,
+                }
+            })
+            .collect();
+        for backend in [&BruteForce as &dyn TraceBackend, &Prefiltered] {
+            let out = backend.radiance(&env, &mats, &queries).unwrap();
+            for l in out {
+                assert!(
+                    (l - rho * e).abs().max_element() < 2e-3 * (rho * e).max_element(),
+                    "{}: {l} vs {}",
+                    backend.name(),
+                    rho * e
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn white_furnace_rough_sphere_conserves_energy() {
+        // Under a constant white environment of radiance 1, L equals the directional
+        // albedo, which is at most rho_d + rho_s <= 1 and at least rho_d.
+        let env = Lighting::new(CubeMap::constant(64, Vec3::ONE));
+        let mats = [Microfacet::new(
+            Vec3::splat(0.5),
+            Vec3::splat(0.5),
+            TabulatedNdf::ggx(0.4),
+        )];
+        let n = Vec3::Y;
+        for theta in [0.0f32, 0.6, 1.2] {
+            let v = Vec3::new(theta.sin(), theta.cos(), 0.0);
+            let q = [TraceQuery {
+                normal_world: n,
+                view_world: v,
+                material: 0,
+            }];
+            for backend in [&BruteForce as &dyn TraceBackend, &Prefiltered] {
+                let l = backend.radiance(&env, &mats, &q).unwrap()[0];
+                assert!(l.max_element() <= 1.0 + 1e-3, "{}: {l}", backend.name());
+                assert!(l.min_element() >= 0.5 * 0.99, "{}: {l}", backend.name());
+            }
+            // And it matches the directional albedo by independent quadrature.
+            let wo_local = Vec3::new(theta.sin(), 0.0, theta.cos());
+            let albedo = crate::brdf::directional_albedo(&mats[0], wo_local, 400, 256);
+            let l = BruteForce::eval_one(&env, &mats[0], n, v);
+            assert!((l - albedo).abs().max_element() < 5e-3, "{l} vs {albedo}");
+        }
+    }
+
+    #[test]
+    fn fast_path_agrees_with_brute_force_on_random_configurations() {
+        // Stated tolerance, relative to the brute-force radiance (plus 1e-3 absolute), for
+        // lobes of roughness 0.08-0.57 at any view on a 64-texel map: 1% on average and
+        // 5% at worst (rough lobes at grazing views, clipped by the horizon).
+        let env = Lighting::new(test_env(64));
+        let mut seed = 11u64;
+        let mats: Vec<Microfacet> = (0..8)
+            .map(|k| {
+                let alpha = 0.08 + 0.07 * k as f32;
+                let ndf = if k % 2 == 0 {
+                    TabulatedNdf::ggx(alpha)
+                } else {
+                    TabulatedNdf::beckmann(alpha)
+                };
+                Microfacet::new(
+                    Vec3::new(rng(&mut seed), rng(&mut seed), rng(&mut seed)) * 0.5,
+                    Vec3::new(1.0, 2.0, 4.0) * (1.0 + 3.0 * rng(&mut seed)),
+                    ndf,
+                )
+            })
+            .collect();
+        let queries: Vec<TraceQuery> = (0..400)
+            .map(|i| {
+                let n = unit(&mut seed);
+                let mut v = unit(&mut seed);
+                if v.dot(n) < 0.1 {
+                    v = (v + n * 1.5).normalize();
+                }
+                TraceQuery {
+                    normal_world: n,
+                    view_world: v,
+                    material: (i % mats.len()) as u32,
+                }
+            })
+            .collect();
+        let a = BruteForce.radiance(&env, &mats, &queries).unwrap();
+        let b = Prefiltered.radiance(&env, &mats, &queries).unwrap();
+        let mut worst = 0.0f32;
+        let mut mean = 0.0f32;
+        for (x, y) in a.iter().zip(&b) {
+            let err = (*x - *y).abs().max_element() / (x.max_element() + 1e-3);
+            worst = worst.max(err);
+            mean += err / a.len() as f32;
+        }
+        assert!(mean < 0.01, "mean relative difference {mean}");
+        assert!(worst < 0.05, "worst relative difference {worst}");
+    }
+}
