@@ -13,4 +13,8 @@ pub mod error;
 
 pub use error::{Error, Result};
 pub mod camera;
+pub mod capture;
+pub mod io;
+mod json;
 pub mod points;
+pub mod result;
