@@ -562,6 +562,25 @@ mod tests {
     }
 
     #[test]
+    fn radiance_hdr_reads_as_float_rgb() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("sky.hdr");
+        // RGBE keeps 8 mantissa bits: powers of two survive exactly.
+        let px = [[1.0, 0.5, 0.25], [4.0, 2.0, 0.0]].map(image::Rgb);
+        let mut buf = Vec::new();
+        image::codecs::hdr::HdrEncoder::new(&mut buf)
+            .encode(&px, 2, 1)
+            .unwrap();
+        std::fs::write(&path, buf).unwrap();
+        let img = read_envmap_equirect(&path).unwrap();
+        assert_eq!((img.width, img.height), (2, 1));
+        assert_eq!(img.data, vec![[1.0, 0.5, 0.25], [4.0, 2.0, 0.0]]);
+        std::fs::write(&path, b"not an image").unwrap();
+        let e = read_rgb_f32(&path).unwrap_err().to_string();
+        assert!(e.contains("sky.hdr"), "{e}");
+    }
+
+    #[test]
     fn envmap_must_be_two_to_one() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("wide.exr");
