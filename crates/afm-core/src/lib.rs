@@ -9,13 +9,18 @@
 //! are unit `glam::Vec3`; names carry their frame (`normal_world`, `object_to_world`) and
 //! units (`angle_rad`, `solid_angle_sr`).
 
+pub mod brdf;
+pub mod camera;
+pub mod capture;
+pub mod cubemap;
+pub mod envmap;
 pub mod error;
+pub mod integral;
+pub mod io;
+mod json;
+pub mod ndf;
+pub mod nnls;
+pub mod points;
+pub mod result;
 
 pub use error::{Error, Result};
-pub mod camera;
-pub mod points;
-pub mod cubemap;
-pub mod brdf;
-pub mod ndf;
-pub mod integral;
-pub mod envmap;
