@@ -13,4 +13,6 @@ pub mod error;
 
 pub use error::{Error, Result};
 pub mod camera;
+pub mod mesh;
 pub mod points;
+pub mod raster;
