@@ -963,15 +963,30 @@ mod tests {
         assert!((m.normals[4] - Vec3::NEG_Y).length() < 1e-6);
     }
 
-    /// The same mesh as `PLY_ASCII`, binary little endian, with unusual index types.
-    fn ply_binary() -> Vec<u8> {
-        let mut b = b"ply\r\nformat binary_little_endian 1.0\r\n\
+    /// The same mesh as `PLY_ASCII`, in binary, with unusual property and index types.
+    fn ply_binary(big_endian: bool) -> Vec<u8> {
+        let header = if big_endian {
+            "binary_big_endian"
+        } else {
+            "binary_little_endian"
+        };
+        let mut b = format!("ply\r\nformat {header} 1.0\r\n").into_bytes();
+        // Appends a value's bytes in the file's byte order.
+        let put = |b: &mut Vec<u8>, le: &[u8]| {
+            let start = b.len();
+            b.extend_from_slice(le);
+            if big_endian {
+                b[start..].reverse();
+            }
+        };
+        b.extend_from_slice(
+            b"\
             element vertex 5\r\nproperty double x\r\nproperty float y\r\nproperty float z\r\n\
             property uchar red\r\nproperty float texture_u\r\nproperty float texture_v\r\n\
             element face 2\r\nproperty uchar flags\r\nproperty list ushort uint vertex_index\r\n\
-            end_header\r\n"
-            .to_vec();
-        let verts = [
+            end_header\r\n",
+        );
+        let verts: [[f64; 5]; 5] = [
             [0.0, 0.0, 0.0, 0.0, 0.0],
             [1.0, 0.0, 0.0, 1.0, 0.0],
             [1.0, 1.0, 0.0, 1.0, 1.0],
@@ -979,26 +994,27 @@ mod tests {
             [0.0, 0.0, 1.0, 0.5, 0.5],
         ];
         for v in verts {
-            b.extend_from_slice(&(v[0] as f64).to_le_bytes());
-            b.extend_from_slice(&(v[1] as f32).to_le_bytes());
-            b.extend_from_slice(&(v[2] as f32).to_le_bytes());
+            put(&mut b, &v[0].to_le_bytes());
+            put(&mut b, &(v[1] as f32).to_le_bytes());
+            put(&mut b, &(v[2] as f32).to_le_bytes());
             b.push(200);
-            b.extend_from_slice(&(v[3] as f32).to_le_bytes());
-            b.extend_from_slice(&(v[4] as f32).to_le_bytes());
+            put(&mut b, &(v[3] as f32).to_le_bytes());
+            put(&mut b, &(v[4] as f32).to_le_bytes());
         }
         for face in [&[0u32, 1, 2, 3][..], &[0, 1, 4]] {
             b.push(7);
-            b.extend_from_slice(&(face.len() as u16).to_le_bytes());
+            put(&mut b, &(face.len() as u16).to_le_bytes());
             for i in face {
-                b.extend_from_slice(&i.to_le_bytes());
+                put(&mut b, &i.to_le_bytes());
             }
         }
         b
     }
 
     #[test]
-    fn ply_binary_little_endian_matches_ascii() {
-        let f = write_temp(".ply", &ply_binary());
+    fn ply_binary_matches_ascii() {
+        let be = Mesh::load(write_temp(".ply", &ply_binary(true)).path()).unwrap();
+        let f = write_temp(".ply", &ply_binary(false));
         let m = Mesh::load(f.path()).unwrap();
         let a = Mesh::load(write_temp(".ply", PLY_ASCII.as_bytes()).path()).unwrap();
         assert_eq!(m.positions, a.positions);
@@ -1008,11 +1024,12 @@ mod tests {
         for n in &m.normals {
             assert!((n.length() - 1.0).abs() < 1e-5);
         }
+        assert_eq!(be, m);
     }
 
     #[test]
     fn ply_truncated_binary_and_bad_header_are_errors() {
-        let mut b = ply_binary();
+        let mut b = ply_binary(false);
         b.truncate(b.len() - 3);
         let f = write_temp(".ply", &b);
         let e = Mesh::load(f.path()).unwrap_err().to_string();
@@ -1054,6 +1071,10 @@ mod tests {
         let f = write_temp(".ply", ply.as_bytes());
         let e = Mesh::load(f.path()).unwrap_err().to_string();
         assert!(e.contains("non-finite"), "{e}");
+
+        let f = write_temp(".obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n");
+        let e = Mesh::load(f.path()).unwrap_err().to_string();
+        assert!(e.contains(&f.path().display().to_string()), "{e}");
 
         let f = write_temp(".stl", b"solid x\n");
         let e = Mesh::load(f.path()).unwrap_err().to_string();
@@ -1163,6 +1184,61 @@ mod tests {
         }
         let mirrored = m.transformed(Mat4::from_scale(Vec3::new(-1.0, 1.0, 1.0)));
         outward(&mirrored, |_| Vec3::ZERO);
+    }
+
+    #[test]
+    fn gltf_merges_instances_with_node_transforms_and_flips_v() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut bin = Vec::new();
+        for v in [0.0f32, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0] {
+            bin.extend_from_slice(&v.to_le_bytes());
+        }
+        for v in [0.0f32, 0.0, 1.0, 0.0, 0.0, 0.25] {
+            bin.extend_from_slice(&v.to_le_bytes());
+        }
+        for i in [0u16, 1, 2] {
+            bin.extend_from_slice(&i.to_le_bytes());
+        }
+        std::fs::write(dir.path().join("tri.bin"), &bin).unwrap();
+        let json = r#"{
+          "asset": {"version": "2.0"},
+          "scene": 0,
+          "scenes": [{"nodes": [0, 2]}],
+          "nodes": [
+            {"translation": [1, 2, 3], "children": [1]},
+            {"scale": [2, 2, 2], "mesh": 0},
+            {"mesh": 0}
+          ],
+          "meshes": [{"primitives": [{"attributes": {"POSITION": 0, "TEXCOORD_0": 1}, "indices": 2}]}],
+          "buffers": [{"uri": "tri.bin", "byteLength": 66}],
+          "bufferViews": [
+            {"buffer": 0, "byteOffset": 0, "byteLength": 36},
+            {"buffer": 0, "byteOffset": 36, "byteLength": 24},
+            {"buffer": 0, "byteOffset": 60, "byteLength": 6}
+          ],
+          "accessors": [
+            {"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3",
+             "min": [0, 0, 0], "max": [1, 1, 0]},
+            {"bufferView": 1, "componentType": 5126, "count": 3, "type": "VEC2"},
+            {"bufferView": 2, "componentType": 5123, "count": 3, "type": "SCALAR"}
+          ]
+        }"#;
+        let path = dir.path().join("tri.gltf");
+        std::fs::write(&path, json).unwrap();
+        let m = Mesh::load(&path).unwrap();
+        assert_eq!(m.indices.len(), 2);
+        let local = [Vec3::ZERO, Vec3::X, Vec3::Y];
+        // First instance: translate(1, 2, 3) * scale(2); second: identity.
+        for (k, p) in local.iter().enumerate() {
+            assert!((m.positions[k] - (Vec3::new(1.0, 2.0, 3.0) + 2.0 * *p)).length() < 1e-6);
+            assert!((m.positions[3 + k] - *p).length() < 1e-6);
+        }
+        // glTF v runs down the image; the mesh's UVs run up.
+        let uvs = m.uvs.as_ref().unwrap();
+        assert_eq!(uvs[0], Vec2::new(0.0, 1.0));
+        assert_eq!(uvs[1], Vec2::new(1.0, 1.0));
+        assert_eq!(uvs[2], Vec2::new(0.0, 0.75));
+        assert!(m.normals.iter().all(|n| (*n - Vec3::Z).length() < 1e-6));
     }
 
     #[test]
