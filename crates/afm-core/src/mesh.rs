@@ -651,6 +651,9 @@ fn load_ply(path: &Path) -> Result<Parts> {
 
 fn parse_ply(bytes: &[u8]) -> std::result::Result<Parts, String> {
     const END: &[u8] = b"end_header";
+    if !bytes.starts_with(b"ply") {
+        return Err("malformed PLY header: the file does not start with 'ply'".into());
+    }
     let end = bytes
         .windows(END.len())
         .position(|w| w == END)
@@ -1033,6 +1036,7 @@ mod tests {
         b.truncate(b.len() - 3);
         let f = write_temp(".ply", &b);
         let e = Mesh::load(f.path()).unwrap_err().to_string();
+        println!("{e}");
         assert!(e.contains(&f.path().display().to_string()), "{e}");
         assert!(e.contains("end of data"), "{e}");
         let f = write_temp(
@@ -1040,9 +1044,11 @@ mod tests {
             b"ply\nformat ascii 1.0\nelement vertex 1\nproperty flt x\nend_header\n",
         );
         let e = Mesh::load(f.path()).unwrap_err().to_string();
+        println!("{e}");
         assert!(e.contains("malformed PLY header"), "{e}");
         let f = write_temp(".ply", b"not a ply\n");
         let e = Mesh::load(f.path()).unwrap_err().to_string();
+        println!("{e}");
         assert!(e.contains("malformed PLY header"), "{e}");
     }
 
@@ -1054,6 +1060,7 @@ mod tests {
 
         let f = write_temp(".obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\n");
         let e = Mesh::load(f.path()).unwrap_err().to_string();
+        println!("{e}");
         assert!(
             e.contains(&f.path().display().to_string()) && e.contains("no faces"),
             "{e}"
@@ -1064,20 +1071,24 @@ mod tests {
             property list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n";
         let f = write_temp(".ply", ply.as_bytes());
         let e = Mesh::load(f.path()).unwrap_err().to_string();
+        println!("{e}");
         assert!(e.contains(&f.path().display().to_string()), "{e}");
         assert!(e.contains("out of range") && e.contains('7'), "{e}");
 
         let ply = ply.replace("1 0 0\n0 1 0\n3 0 1 7", "nan 0 0\n0 1 0\n3 0 1 2");
         let f = write_temp(".ply", ply.as_bytes());
         let e = Mesh::load(f.path()).unwrap_err().to_string();
+        println!("{e}");
         assert!(e.contains("non-finite"), "{e}");
 
         let f = write_temp(".obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n");
         let e = Mesh::load(f.path()).unwrap_err().to_string();
+        println!("{e}");
         assert!(e.contains(&f.path().display().to_string()), "{e}");
 
         let f = write_temp(".stl", b"solid x\n");
         let e = Mesh::load(f.path()).unwrap_err().to_string();
+        println!("{e}");
         assert!(
             e.contains(&f.path().display().to_string()) && e.contains("unknown mesh extension"),
             "{e}"
