@@ -230,7 +230,11 @@ pub fn directional_albedo(brdf: &Microfacet, wo: Vec3, n_theta: usize, n_phi: us
         let dmu = t0.cos() - t1.cos();
         for b in 0..n_phi {
             let phi = (b as f32 + 0.5) / n_phi as f32 * 2.0 * PI;
-            let wi = Vec3::new(theta.sin() * phi.cos(), theta.sin() * phi.sin(), theta.cos());
+            let wi = Vec3::new(
+                theta.sin() * phi.cos(),
+                theta.sin() * phi.sin(),
+                theta.cos(),
+            );
             acc += brdf.eval_cos(n, wi, wo) * (dmu * 2.0 * PI / n_phi as f32);
         }
     }
@@ -282,7 +286,11 @@ mod tests {
             TabulatedNdf::from_fn(FRAC_PI_2, |_| 1.0),
         ] {
             let g = ShadowTable::from_ndf(&ndf);
-            assert!((g.samples[0] - 1.0).abs() < 2e-3, "G'(0) = {}", g.samples[0]);
+            assert!(
+                (g.samples[0] - 1.0).abs() < 2e-3,
+                "G'(0) = {}",
+                g.samples[0]
+            );
             assert!(g.samples.iter().all(|v| (0.0..=1.0).contains(v)));
             // Non-increasing with theta.
             for k in 1..SHADOW_SAMPLES {
@@ -306,7 +314,10 @@ mod tests {
             let erf = erf(a);
             let smith = 2.0 / (1.0 + erf + (-a * a).exp() / (a * std::f64::consts::PI.sqrt()));
             let ours = g.eval_cos(theta.cos()) as f64;
-            assert!((ours - smith).abs() < 0.02, "theta {theta}: {ours} vs {smith}");
+            assert!(
+                (ours - smith).abs() < 0.02,
+                "theta {theta}: {ours} vs {smith}"
+            );
         }
     }
 
@@ -342,13 +353,20 @@ mod tests {
     #[test]
     fn white_furnace_energy_is_bounded() {
         // rho_d + rho_s <= 1 must reflect at most what arrives, for any view direction.
-        for ndf in [TabulatedNdf::ggx(0.1), TabulatedNdf::beckmann(0.4), TabulatedNdf::ggx(0.6)] {
+        for ndf in [
+            TabulatedNdf::ggx(0.1),
+            TabulatedNdf::beckmann(0.4),
+            TabulatedNdf::ggx(0.6),
+        ] {
             let brdf = Microfacet::new(Vec3::splat(0.4), Vec3::splat(0.6), ndf);
             for theta_o in [0.0f32, 0.5, 1.0, 1.4] {
                 let wo = Vec3::new(theta_o.sin(), 0.0, theta_o.cos());
                 let a = directional_albedo(&brdf, wo, 400, 256);
                 assert!(a.max_element() <= 1.0 + 1e-3, "theta_o {theta_o}: {a}");
-                assert!(a.min_element() > 0.4 * 0.95, "diffuse part alone is 0.4: {a}");
+                assert!(
+                    a.min_element() > 0.4 * 0.95,
+                    "diffuse part alone is 0.4: {a}"
+                );
             }
         }
         // Pure specular with F = 1 would be <= 1 by the microfacet construction; with
@@ -363,6 +381,9 @@ mod tests {
     fn lambertian_albedo_is_rho_d() {
         let brdf = Microfacet::lambertian(Vec3::new(0.2, 0.5, 0.9));
         let a = directional_albedo(&brdf, Vec3::new(0.3, 0.0, 0.95).normalize(), 200, 64);
-        assert!((a - Vec3::new(0.2, 0.5, 0.9)).abs().max_element() < 2e-3, "{a}");
+        assert!(
+            (a - Vec3::new(0.2, 0.5, 0.9)).abs().max_element() < 2e-3,
+            "{a}"
+        );
     }
 }

@@ -162,7 +162,10 @@ mod tests {
             let (o, d) = cam.ray(px, py);
             let p = o + d * 3.7;
             let (uv, depth) = cam.project(p).unwrap();
-            assert!((uv - Vec2::new(px, py)).length() < 1e-3, "{uv:?} vs {px},{py}");
+            assert!(
+                (uv - Vec2::new(px, py)).length() < 1e-3,
+                "{uv:?} vs {px},{py}"
+            );
             assert!(depth > 0.0);
         }
     }
@@ -181,14 +184,23 @@ mod tests {
         let cam = Camera::look_at_pinhole(Vec3::new(0.0, 0.0, 4.0), Vec3::ZERO, 64, 64, 0.6);
         let (top, _) = cam.project(Vec3::new(0.0, 0.5, 0.0)).unwrap();
         let (right, _) = cam.project(Vec3::new(0.5, 0.0, 0.0)).unwrap();
-        assert!(top.y < 32.0, "world +Y must be up (smaller image y): {top:?}");
-        assert!(right.x > 32.0, "world +X must be right for a camera on +Z: {right:?}");
+        assert!(
+            top.y < 32.0,
+            "world +Y must be up (smaller image y): {top:?}"
+        );
+        assert!(
+            right.x > 32.0,
+            "world +X must be right for a camera on +Z: {right:?}"
+        );
         let r = Mat4::from_cols(
             cam.camera_to_world.x_axis,
             cam.camera_to_world.y_axis,
             cam.camera_to_world.z_axis,
             glam::Vec4::W,
         );
-        assert!((r.determinant() - 1.0).abs() < 1e-5, "right-handed rotation");
+        assert!(
+            (r.determinant() - 1.0).abs() < 1e-5,
+            "right-handed rotation"
+        );
     }
 }

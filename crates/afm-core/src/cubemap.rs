@@ -383,7 +383,10 @@ impl CubeMap {
     /// The next coarser pyramid level (n / 2): each texel is the solid-angle-weighted mean
     /// of its four children, so the integral of radiance is conserved exactly.
     pub fn downsample(&self) -> CubeMap {
-        assert!(self.n >= 2 && self.n.is_multiple_of(2), "downsample needs even n");
+        assert!(
+            self.n >= 2 && self.n.is_multiple_of(2),
+            "downsample needs even n"
+        );
         let n = self.n;
         let m = n / 2;
         let sa: Vec<f32> = (0..n * n)
@@ -476,7 +479,14 @@ impl CubeMap {
         let (w, h) = (4 * n, 3 * n);
         let mut img = vec![Vec3::ZERO; w * h];
         // (face, column, row) of each face in the cross.
-        let place = [(0, 2, 1), (1, 0, 1), (2, 1, 0), (3, 1, 2), (4, 1, 1), (5, 3, 1)];
+        let place = [
+            (0, 2, 1),
+            (1, 0, 1),
+            (2, 1, 0),
+            (3, 1, 2),
+            (4, 1, 1),
+            (5, 3, 1),
+        ];
         for (face, cx, cy) in place {
             for j in 0..n {
                 for i in 0..n {
@@ -494,7 +504,14 @@ impl CubeMap {
         }
         let n = w / 4;
         let mut out = CubeMap::new(n);
-        let place = [(0, 2, 1), (1, 0, 1), (2, 1, 0), (3, 1, 2), (4, 1, 1), (5, 3, 1)];
+        let place = [
+            (0, 2, 1),
+            (1, 0, 1),
+            (2, 1, 0),
+            (3, 1, 2),
+            (4, 1, 1),
+            (5, 3, 1),
+        ];
         for (face, cx, cy) in place {
             for j in 0..n {
                 for i in 0..n {
@@ -585,7 +602,10 @@ impl CubeMap {
             })
             .collect();
         let (g, l): (Vec<Vec3>, Vec<Vec3>) = pairs.into_iter().unzip();
-        (CubeMap { n: self.n, data: g }, CubeMap { n: self.n, data: l })
+        (
+            CubeMap { n: self.n, data: g },
+            CubeMap { n: self.n, data: l },
+        )
     }
 
     /// Per-texel luminance (Rec.709).
@@ -653,7 +673,10 @@ mod tests {
         for n in [1usize, 4, 32, 128] {
             let geo = CubeGeometry::new(n);
             let total: f64 = geo.solid_angle_sr.iter().map(|&w| w as f64).sum();
-            assert!((total - 4.0 * std::f64::consts::PI).abs() < 1e-4, "n={n}: {total}");
+            assert!(
+                (total - 4.0 * std::f64::consts::PI).abs() < 1e-4,
+                "n={n}: {total}"
+            );
         }
     }
 
@@ -723,7 +746,10 @@ mod tests {
         while m.n > 1 {
             m = m.downsample();
             let i = m.integral(&CubeGeometry::new(m.n));
-            assert!((i - i0).abs().max_element() < 1e-3 * i0.max_element(), "{i} vs {i0}");
+            assert!(
+                (i - i0).abs().max_element() < 1e-3 * i0.max_element(),
+                "{i} vs {i0}"
+            );
         }
     }
 
@@ -741,7 +767,11 @@ mod tests {
         let cube = CubeMap::from_equirect(w, h, &px, 32);
         let geo = CubeGeometry::new(32);
         for (d, e) in geo.direction.iter().zip(&cube.data) {
-            assert!((*e - f(*d)).abs().max_element() < 0.02, "{d:?}: {e} vs {}", f(*d));
+            assert!(
+                (*e - f(*d)).abs().max_element() < 0.02,
+                "{d:?}: {e} vs {}",
+                f(*d)
+            );
         }
         // Integral of (1 + d.y) over the sphere is 4 pi.
         let i = cube.integral(&geo);
@@ -800,7 +830,11 @@ mod tests {
             let b = spike.blur(&geo, kernel_sr);
             let sigma2 = kernel_sr / std::f32::consts::TAU;
             let (mut m0, mut m2) = (0.0f64, 0.0f64);
-            for (d, (e, w)) in geo.direction.iter().zip(b.data.iter().zip(&geo.solid_angle_sr)) {
+            for (d, (e, w)) in geo
+                .direction
+                .iter()
+                .zip(b.data.iter().zip(&geo.solid_angle_sr))
+            {
                 let th = d.dot(axis).clamp(-1.0, 1.0).acos() as f64;
                 m0 += (e.x * w) as f64;
                 m2 += (e.x * w) as f64 * th * th;
@@ -828,7 +862,11 @@ mod tests {
             if d.z.abs() > 0.15 {
                 assert_eq!(lk.signum(), (-d.z).signum(), "lap {lk} at {d:?}");
             }
-            assert!((lk + 2.0 * d.z).abs() < 0.5, "lap {lk} vs {} at {d:?}", -2.0 * d.z);
+            assert!(
+                (lk + 2.0 * d.z).abs() < 0.5,
+                "lap {lk} vs {} at {d:?}",
+                -2.0 * d.z
+            );
             grad_err += (gk - sin_t).abs() as f64;
             lap_err += (lk + 2.0 * d.z).abs() as f64;
         }
@@ -848,8 +886,8 @@ mod tests {
             (rng >> 11) as f32 / (1u64 << 53) as f32
         };
         for _ in 0..200 {
-            let axis = Vec3::new(next() * 2.0 - 1.0, next() * 2.0 - 1.0, next() * 2.0 - 1.0)
-                .normalize();
+            let axis =
+                Vec3::new(next() * 2.0 - 1.0, next() * 2.0 - 1.0, next() * 2.0 - 1.0).normalize();
             let half = 0.02 + next() * 1.2;
             let mut fast = Vec::new();
             geo.for_each_in_cone(axis, half, |k| fast.push(k));

@@ -96,10 +96,30 @@ impl Procedural {
                 let mut e = Vec3::splat(0.03) + Vec3::splat(0.05) * d.y.max(0.0);
                 // Soft boxes: (centre direction, half-width, half-height, radiance).
                 let boxes = [
-                    (Vec3::new(0.8, 0.45, 0.4), 0.35, 0.22, Vec3::new(12.0, 12.0, 11.0)),
-                    (Vec3::new(-0.7, 0.3, 0.6), 0.18, 0.4, Vec3::new(7.0, 7.5, 8.0)),
-                    (Vec3::new(0.0, 1.0, -0.2), 0.3, 0.3, Vec3::new(5.0, 5.0, 5.0)),
-                    (Vec3::new(-0.3, 0.2, -0.95), 0.5, 0.12, Vec3::new(3.0, 2.6, 2.2)),
+                    (
+                        Vec3::new(0.8, 0.45, 0.4),
+                        0.35,
+                        0.22,
+                        Vec3::new(12.0, 12.0, 11.0),
+                    ),
+                    (
+                        Vec3::new(-0.7, 0.3, 0.6),
+                        0.18,
+                        0.4,
+                        Vec3::new(7.0, 7.5, 8.0),
+                    ),
+                    (
+                        Vec3::new(0.0, 1.0, -0.2),
+                        0.3,
+                        0.3,
+                        Vec3::new(5.0, 5.0, 5.0),
+                    ),
+                    (
+                        Vec3::new(-0.3, 0.2, -0.95),
+                        0.5,
+                        0.12,
+                        Vec3::new(3.0, 2.6, 2.2),
+                    ),
                 ];
                 for (c, hw, hh, rad) in boxes {
                     if in_rect(d, c.normalize(), hw, hh) {
@@ -116,9 +136,24 @@ impl Procedural {
                     Vec3::ZERO
                 };
                 let windows = [
-                    (Vec3::new(0.0, 0.25, 1.0), 0.45, 0.3, Vec3::new(9.0, 10.0, 12.0)),
-                    (Vec3::new(1.0, 0.25, -0.2), 0.25, 0.3, Vec3::new(6.0, 6.5, 8.0)),
-                    (Vec3::new(0.0, -1.0, 0.0), 0.15, 0.15, Vec3::new(0.0, 0.0, 0.0)),
+                    (
+                        Vec3::new(0.0, 0.25, 1.0),
+                        0.45,
+                        0.3,
+                        Vec3::new(9.0, 10.0, 12.0),
+                    ),
+                    (
+                        Vec3::new(1.0, 0.25, -0.2),
+                        0.25,
+                        0.3,
+                        Vec3::new(6.0, 6.5, 8.0),
+                    ),
+                    (
+                        Vec3::new(0.0, -1.0, 0.0),
+                        0.15,
+                        0.15,
+                        Vec3::new(0.0, 0.0, 0.0),
+                    ),
                 ];
                 let mut e = wall + floor;
                 for (c, hw, hh, rad) in windows {
@@ -190,7 +225,11 @@ mod tests {
         let map = env.to_cubemap(32);
         let i = map.integral(&CubeGeometry::new(32));
         let expected = 2.0 * PI * 5.0;
-        assert!((i.x - expected).abs() < 5e-3 * expected, "{} vs {expected}", i.x);
+        assert!(
+            (i.x - expected).abs() < 5e-3 * expected,
+            "{} vs {expected}",
+            i.x
+        );
     }
 
     #[test]
@@ -211,7 +250,10 @@ mod tests {
         .integral(&CubeGeometry::new(64));
         let sun = (with - without).x;
         let expected = 1000.0 * 2.0 * PI * (1.0 - r.cos());
-        assert!((sun - expected).abs() < 0.03 * expected, "{sun} vs {expected}");
+        assert!(
+            (sun - expected).abs() < 0.03 * expected,
+            "{sun} vs {expected}"
+        );
     }
 
     #[test]

@@ -60,7 +60,10 @@ const IRRADIANCE_SOURCE_N: usize = 16;
 impl Lighting {
     /// Prepares `env` (its `n` must be a power of two).
     pub fn new(env: CubeMap) -> Lighting {
-        assert!(env.n.is_power_of_two(), "cube map size must be a power of two");
+        assert!(
+            env.n.is_power_of_two(),
+            "cube map size must be a power of two"
+        );
         let mut levels = vec![env];
         while levels.last().unwrap().n > 1 {
             let next = levels.last().unwrap().downsample();
@@ -163,7 +166,12 @@ impl TraceBackend for BruteForce {
         Ok(queries
             .par_iter()
             .map(|q| {
-                Self::eval_one(env, &materials[q.material as usize], q.normal_world, q.view_world)
+                Self::eval_one(
+                    env,
+                    &materials[q.material as usize],
+                    q.normal_world,
+                    q.view_world,
+                )
             })
             .collect())
     }
@@ -268,7 +276,12 @@ impl TraceBackend for Prefiltered {
         Ok(queries
             .par_iter()
             .map(|q| {
-                Self::eval_one(env, &materials[q.material as usize], q.normal_world, q.view_world)
+                Self::eval_one(
+                    env,
+                    &materials[q.material as usize],
+                    q.normal_world,
+                    q.view_world,
+                )
             })
             .collect())
     }

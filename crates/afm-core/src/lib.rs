@@ -18,9 +18,13 @@ pub mod error;
 pub mod integral;
 pub mod io;
 mod json;
+pub mod mesh;
 pub mod ndf;
 pub mod nnls;
 pub mod points;
+pub mod raster;
+pub mod render;
 pub mod result;
+pub mod synth;
 
 pub use error::{Error, Result};

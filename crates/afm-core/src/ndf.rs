@@ -183,9 +183,15 @@ impl TabulatedNdf {
             return self.lambda_rad;
         }
         let target = energy.clamp(0.0, 1.0) as f64 * total;
-        let k = cum.partition_point(|&c| c < target).clamp(1, NDF_SAMPLES - 1);
+        let k = cum
+            .partition_point(|&c| c < target)
+            .clamp(1, NDF_SAMPLES - 1);
         let (c0, c1) = (cum[k - 1], cum[k]);
-        let f = if c1 > c0 { (target - c0) / (c1 - c0) } else { 0.0 };
+        let f = if c1 > c0 {
+            (target - c0) / (c1 - c0)
+        } else {
+            0.0
+        };
         (((k - 1) as f64 + f) * step) as f32
     }
 
@@ -296,7 +302,11 @@ fn energy_angle(d: &dyn Fn(f32) -> f32, lim: f32, energy: f32) -> f32 {
         return 0.0;
     }
     let (c0, c1) = (cum[k - 1], cum[k]);
-    let f = if c1 > c0 { (target - c0) / (c1 - c0) } else { 0.0 };
+    let f = if c1 > c0 {
+        (target - c0) / (c1 - c0)
+    } else {
+        0.0
+    };
     (((k - 1) as f64 + f) * h) as f32
 }
 
@@ -364,7 +374,11 @@ mod tests {
             let ndf = TabulatedNdf::beckmann(m);
             let total = brute_energy(|t| beckmann_d(m, t), FRAC_PI_2);
             let inside = brute_energy(|t| beckmann_d(m, t), ndf.lambda_rad);
-            assert!((inside / total - 0.995).abs() < 2e-3, "m={m}: {}", inside / total);
+            assert!(
+                (inside / total - 0.995).abs() < 2e-3,
+                "m={m}: {}",
+                inside / total
+            );
             assert!(ndf.lambda_rad <= FRAC_PI_2);
         }
         // Sharper lobes get smaller footprints.

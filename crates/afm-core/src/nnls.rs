@@ -5,7 +5,10 @@
 /// `atb = A^T b`. Returns `x`. Degenerate directions are handled by a tiny ridge.
 pub fn nnls_normal(ata: &[f64], atb: &[f64], n: usize) -> Vec<f64> {
     debug_assert_eq!(ata.len(), n * n);
-    let scale = (0..n).map(|i| ata[i * n + i]).fold(0.0f64, f64::max).max(1e-300);
+    let scale = (0..n)
+        .map(|i| ata[i * n + i])
+        .fold(0.0f64, f64::max)
+        .max(1e-300);
     let ridge = 1e-10 * scale;
     let tol = 1e-12 * scale.max(atb.iter().fold(0.0f64, |m, v| m.max(v.abs())));
     let mut x = vec![0.0f64; n];
@@ -216,7 +219,9 @@ mod tests {
         // A blurred-observation design (each row a smooth kernel over the 32 samples),
         // exact data from a decreasing table: the constrained solve must return it.
         let n = 32;
-        let truth: Vec<f64> = (0..n).map(|k| (-(k as f64 / 6.0).powi(2)).exp() * 5.0).collect();
+        let truth: Vec<f64> = (0..n)
+            .map(|k| (-(k as f64 / 6.0).powi(2)).exp() * 5.0)
+            .collect();
         let mut eq = NormalEquations::new(n);
         let mut seed = 5u64;
         for r in 0..200 {
@@ -230,7 +235,12 @@ mod tests {
         }
         let d = nnls_monotone_decreasing(&eq.ata, &eq.atb, n);
         for k in 0..n {
-            assert!((d[k] - truth[k]).abs() < 1e-4 * 5.0, "k={k}: {} vs {}", d[k], truth[k]);
+            assert!(
+                (d[k] - truth[k]).abs() < 1e-4 * 5.0,
+                "k={k}: {} vs {}",
+                d[k],
+                truth[k]
+            );
         }
         for k in 1..n {
             assert!(d[k] <= d[k - 1] + 1e-12);
@@ -244,6 +254,8 @@ mod tests {
         let ata = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
         let atb = [3.0, 1.0, 2.0];
         let d = nnls_monotone_decreasing(&ata, &atb, 3);
-        assert!((d[0] - 3.0).abs() < 1e-9 && (d[1] - 1.5).abs() < 1e-9 && (d[2] - 1.5).abs() < 1e-9);
+        assert!(
+            (d[0] - 3.0).abs() < 1e-9 && (d[1] - 1.5).abs() < 1e-9 && (d[2] - 1.5).abs() < 1e-9
+        );
     }
 }
