@@ -23,6 +23,7 @@ pub mod ndf;
 pub mod nnls;
 pub mod points;
 pub mod raster;
+pub mod recon;
 pub mod render;
 pub mod result;
 pub mod synth;

@@ -1,0 +1,170 @@
+//! §4.2 albedo recovery: with the lighting and the point's normalised NDF fixed, the trace
+//! is `T = rho_d T_d + rho_s T_s` (eq. 14) with the normalised diffuse trace
+//! `T_d = E_d(n) / pi` and specular trace `T_s = sum f_s cos E dw`; eq. 15 is a
+//! non-negative two-variable least-squares fit per colour channel, made robust by
+//! iteratively reweighted least squares with Huber weights (outliers: unmodelled
+//! interreflections, mis-registered or mixed pixels).
+
+use glam::Vec3;
+
+/// One observation of one point.
+#[derive(Clone, Copy, Debug)]
+pub struct AlbedoObservation {
+    pub observed: Vec3,
+    /// `E_d(n) / pi` per channel.
+    pub diffuse_trace: Vec3,
+    /// `sum f_s cos E dw` per channel (with the normalised NDF, no `rho_s`).
+    pub specular_trace: Vec3,
+}
+
+/// Huber threshold in units of the robust residual scale (1.345 gives 95% efficiency
+/// under Gaussian noise).
+const HUBER_K: f32 = 1.345;
+
+/// Fits `(rho_d, rho_s)` per channel; also returns the weighted RMS residual per channel.
+pub fn fit_albedo(obs: &[AlbedoObservation], irls_iterations: usize) -> (Vec3, Vec3, Vec3) {
+    let mut rho_d = Vec3::ZERO;
+    let mut rho_s = Vec3::ZERO;
+    let mut rms = Vec3::ZERO;
+    for c in 0..3 {
+        let (d, s, r) = fit_channel(
+            obs.iter()
+                .map(|o| (o.observed[c], o.diffuse_trace[c], o.specular_trace[c])),
+            irls_iterations,
+        );
+        rho_d[c] = d;
+        rho_s[c] = s;
+        rms[c] = r;
+    }
+    (rho_d, rho_s, rms)
+}
+
+fn fit_channel(
+    obs: impl Iterator<Item = (f32, f32, f32)> + Clone,
+    iterations: usize,
+) -> (f32, f32, f32) {
+    let data: Vec<(f64, f64, f64)> = obs
+        .map(|(t, a, b)| (t as f64, a as f64, b as f64))
+        .collect();
+    if data.is_empty() {
+        return (0.0, 0.0, 0.0);
+    }
+    let mut w = vec![1.0f64; data.len()];
+    let mut sol = (0.0f64, 0.0f64);
+    for it in 0..=iterations {
+        sol = nnls2(&data, &w);
+        if it == iterations {
+            break;
+        }
+        let res: Vec<f64> = data
+            .iter()
+            .map(|(t, a, b)| t - sol.0 * a - sol.1 * b)
+            .collect();
+        // Robust scale: 1.4826 * median absolute residual.
+        let mut abs: Vec<f64> = res.iter().map(|r| r.abs()).collect();
+        abs.sort_by(|a, b| a.total_cmp(b));
+        let mad = 1.4826 * abs[abs.len() / 2];
+        let scale = mad
+            .max(1e-6 * data.iter().map(|d| d.0.abs()).fold(0.0, f64::max))
+            .max(1e-12);
+        for (wi, r) in w.iter_mut().zip(&res) {
+            let u = r.abs() / scale;
+            *wi = if u <= HUBER_K as f64 {
+                1.0
+            } else {
+                HUBER_K as f64 / u
+            };
+        }
+    }
+    let (mut num, mut den) = (0.0f64, 0.0f64);
+    for ((t, a, b), wi) in data.iter().zip(&w) {
+        num += wi * (t - sol.0 * a - sol.1 * b).powi(2);
+        den += wi;
+    }
+    (
+        sol.0 as f32,
+        sol.1 as f32,
+        (num / den.max(1e-300)).sqrt() as f32,
+    )
+}
+
+/// Weighted NNLS in two variables: the unconstrained solution if both are non-negative,
+/// else the better of the two single-variable fits (the KKT cases of the 2D problem).
+fn nnls2(data: &[(f64, f64, f64)], w: &[f64]) -> (f64, f64) {
+    let (mut aa, mut ab, mut bb, mut at, mut bt) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for ((t, a, b), wi) in data.iter().zip(w) {
+        aa += wi * a * a;
+        ab += wi * a * b;
+        bb += wi * b * b;
+        at += wi * a * t;
+        bt += wi * b * t;
+    }
+    let det = aa * bb - ab * ab;
+    if det > 1e-12 * (aa * bb).max(1e-300) {
+        let x = (at * bb - bt * ab) / det;
+        let y = (bt * aa - at * ab) / det;
+        if x >= 0.0 && y >= 0.0 {
+            return (x, y);
+        }
+    }
+    let cost = |x: f64, y: f64| -> f64 {
+        data.iter()
+            .zip(w)
+            .map(|((t, a, b), wi)| wi * (t - x * a - y * b).powi(2))
+            .sum()
+    };
+    let xd = if aa > 0.0 { (at / aa).max(0.0) } else { 0.0 };
+    let ys = if bb > 0.0 { (bt / bb).max(0.0) } else { 0.0 };
+    if cost(xd, 0.0) <= cost(0.0, ys) {
+        (xd, 0.0)
+    } else {
+        (0.0, ys)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recovers_known_albedos_and_resists_outliers() {
+        let (rd, rs) = (Vec3::new(0.3, 0.5, 0.7), Vec3::new(2.0, 1.0, 0.5));
+        let mut obs: Vec<AlbedoObservation> = (0..200)
+            .map(|i| {
+                let t = i as f32 * 0.05;
+                let d = Vec3::splat(0.5 + 0.3 * t.sin());
+                let s = Vec3::splat((t * 1.7).cos().max(0.0).powi(4));
+                AlbedoObservation {
+                    observed: rd * d + rs * s,
+                    diffuse_trace: d,
+                    specular_trace: s,
+                }
+            })
+            .collect();
+        // 5% gross outliers (e.g. a mixed silhouette pixel).
+        for i in (0..200).step_by(20) {
+            obs[i].observed *= 3.0;
+        }
+        let (d, s, _) = fit_albedo(&obs, 6);
+        assert!((d - rd).abs().max_element() < 0.02, "{d}");
+        assert!((s - rs).abs().max_element() < 0.05, "{s}");
+    }
+
+    #[test]
+    fn enforces_non_negativity() {
+        // Data that the unconstrained fit would explain with a negative specular albedo.
+        let obs: Vec<AlbedoObservation> = (0..50)
+            .map(|i| {
+                let s = (i % 5) as f32 * 0.1;
+                AlbedoObservation {
+                    observed: Vec3::splat(0.4 - 0.2 * s),
+                    diffuse_trace: Vec3::ONE,
+                    specular_trace: Vec3::splat(s),
+                }
+            })
+            .collect();
+        let (d, s, _) = fit_albedo(&obs, 0);
+        assert!(s.min_element() >= 0.0 && d.min_element() >= 0.0);
+        assert_eq!(s, Vec3::ZERO);
+    }
+}

@@ -1,0 +1,472 @@
+//! §4.4 initialisation.
+//!
+//! * **First NDF** (footprint `lambda = pi/2`): each point's trace is used as its own,
+//!   hallucinated lighting, expanded orthogonally to the path its mirror direction traces
+//!   on the sphere (Fig. 4a). Such a lighting is constant across the path, so the lobe's
+//!   2D integral against its temporal gradient reduces to a 1D convolution along the path
+//!   with the lobe's projection `P(s) = integral D(theta_h(s, u)) du`, where `s` is the arc
+//!   length along the path and `u` the offset across it; we use `theta_h = |w_i - r| / 2`
+//!   (exact at normal view, an approximation elsewhere that only this first estimate
+//!   uses). The trace is sharpened with a 1D shock filter (the 1D form of eq. 11) before
+//!   differencing, and eq. 10 is solved with the same monotone NNLS as later iterations.
+//! * **Relative specular albedos** from pairs of intersecting traces (Fig. 4b): where two
+//!   points' mirror paths cross, both see the same lighting, so the ratio of their
+//!   (diffuse-floor-subtracted) trace values is the ratio of their specular albedos. The
+//!   crossings are found with a spatial index (a cube-map grid over mirror directions),
+//!   and `log rho_a - log rho_b = log(v_a / v_b)` is solved over all pairs by Gauss-Seidel
+//!   up to one global scale.
+//! * **Initial lighting** `E = I` (Algorithm 1, line 1): observations back-projected to
+//!   their mirror directions, divided by the specular albedo and the Fresnel factor.
+//! * **Diffuse correction** (eq. 17) after the first lighting solve.
+
+use crate::brdf::{fresnel_dielectric, FRESNEL_IOR};
+use crate::cubemap::{luminance, CubeGeometry, CubeMap};
+use crate::integral::irradiance_map;
+use crate::ndf::{TabulatedNdf, NDF_SAMPLES};
+use crate::nnls::{nnls_monotone_decreasing, NormalEquations};
+use glam::Vec3;
+use std::f32::consts::{FRAC_PI_2, PI};
+use std::sync::OnceLock;
+
+/// Number of arc-length samples of the projected basis table.
+const PROFILE_SAMPLES: usize = 512;
+
+/// `P_k(s)` for the 32 hat functions of a `lambda = pi/2` table, `s` in `[0, pi]`.
+fn projected_basis() -> &'static Vec<[f32; NDF_SAMPLES]> {
+    static TABLE: OnceLock<Vec<[f32; NDF_SAMPLES]>> = OnceLock::new();
+    TABLE.get_or_init(|| {
+        let lambda = FRAC_PI_2;
+        let smax = 2.0 * lambda;
+        (0..PROFILE_SAMPLES)
+            .map(|i| {
+                let s = i as f32 / (PROFILE_SAMPLES - 1) as f32 * smax;
+                let mut row = [0.0f32; NDF_SAMPLES];
+                let umax = (smax * smax - s * s).max(0.0).sqrt();
+                let steps = 256;
+                let du = umax / steps as f32;
+                for j in 0..steps {
+                    let u = (j as f32 + 0.5) * du;
+                    let th = (s * s + u * u).sqrt() * 0.5;
+                    if let Some((k, f)) = TabulatedNdf::hat_weights(lambda, th) {
+                        // Both signs of u.
+                        row[k] += 2.0 * du * (1.0 - f);
+                        row[k + 1] += 2.0 * du * f;
+                    }
+                }
+                row
+            })
+            .collect()
+    })
+}
+
+fn profile_at(s: f32) -> Option<&'static [f32; NDF_SAMPLES]> {
+    let table = projected_basis();
+    let x = s.abs() / PI * (PROFILE_SAMPLES - 1) as f32;
+    let i = x.round() as usize;
+    table.get(i)
+}
+
+/// 1D shock filter (eq. 11 on a sampled curve) after a light blur, until the relative
+/// change is below `tol`.
+pub fn shock_filter_1d(values: &[f32], tol: f32, max_steps: usize) -> Vec<f32> {
+    let n = values.len();
+    if n < 3 {
+        return values.to_vec();
+    }
+    // [1 2 1] / 4 blur against noise and ringing.
+    let mut e: Vec<f32> = (0..n)
+        .map(|i| {
+            let a = values[i.saturating_sub(1)];
+            let c = values[(i + 1).min(n - 1)];
+            0.25 * a + 0.5 * values[i] + 0.25 * c
+        })
+        .collect();
+    for _ in 0..max_steps {
+        let next: Vec<f32> = (0..n)
+            .map(|i| {
+                let a = e[i.saturating_sub(1)];
+                let c = e[(i + 1).min(n - 1)];
+                let lap = a + c - 2.0 * e[i];
+                // Upwind gradient magnitude (minmod of one-sided differences keeps the
+                // front from overshooting).
+                let gp = c - e[i];
+                let gm = e[i] - a;
+                let g = if gp * gm > 0.0 {
+                    gp.abs().min(gm.abs())
+                } else {
+                    0.0
+                };
+                e[i] - lap.signum() * g * 0.5
+            })
+            .collect();
+        let change: f32 = next.iter().zip(&e).map(|(a, b)| (a - b).abs()).sum();
+        let total: f32 = e.iter().map(|v| v.abs()).sum();
+        e = next;
+        if total <= 0.0 || change / total < tol {
+            break;
+        }
+    }
+    e
+}
+
+/// One point's trace as the first-NDF estimate needs it: runs of consecutive valid
+/// frames, each a list of `(luminance, mirror direction)`.
+pub type TraceRuns = Vec<Vec<(f32, Vec3)>>;
+
+/// The first NDF of one point (footprint pi/2), or `None` if its trace has no edge.
+pub fn initial_ndf(runs: &TraceRuns, shock_tol: f32, edge_fraction: f32) -> Option<TabulatedNdf> {
+    // Sharpened traces and their gradients, located at the mid-arc between samples.
+    struct Run {
+        mid: Vec<f32>,
+        step: Vec<f32>,
+        obs: Vec<f32>,
+        grad: Vec<f32>,
+    }
+    let mut prepared = Vec::new();
+    let mut gmax = 0.0f32;
+    for run in runs {
+        if run.len() < 4 {
+            continue;
+        }
+        let vals: Vec<f32> = run.iter().map(|s| s.0).collect();
+        let sharp = shock_filter_1d(&vals, shock_tol, 40);
+        let mut arc = vec![0.0f32; run.len()];
+        for i in 1..run.len() {
+            arc[i] = arc[i - 1] + run[i - 1].1.dot(run[i].1).clamp(-1.0, 1.0).acos();
+        }
+        let m = run.len() - 1;
+        let mid: Vec<f32> = (0..m).map(|i| 0.5 * (arc[i] + arc[i + 1])).collect();
+        let step: Vec<f32> = (0..m).map(|i| arc[i + 1] - arc[i]).collect();
+        let obs: Vec<f32> = (0..m).map(|i| vals[i + 1] - vals[i]).collect();
+        let grad: Vec<f32> = (0..m).map(|i| sharp[i + 1] - sharp[i]).collect();
+        gmax = grad.iter().fold(gmax, |g, v| g.max(v.abs()));
+        prepared.push(Run {
+            mid,
+            step,
+            obs,
+            grad,
+        });
+    }
+    if gmax <= 0.0 {
+        return None;
+    }
+    let thresh = edge_fraction * gmax;
+    let mut eq = NormalEquations::new(NDF_SAMPLES);
+    let mut row = [0.0f64; NDF_SAMPLES];
+    for run in &prepared {
+        let edges: Vec<usize> = (0..run.grad.len())
+            .filter(|&j| run.grad[j].abs() > thresh)
+            .collect();
+        if edges.is_empty() {
+            continue;
+        }
+        for i in 0..run.obs.len() {
+            row.fill(0.0);
+            let mut any = false;
+            for &j in &edges {
+                let s = run.mid[i] - run.mid[j];
+                if s.abs() > PI {
+                    continue;
+                }
+                if let Some(p) = profile_at(s) {
+                    let c = (run.grad[j] * run.step[i]) as f64;
+                    for k in 0..NDF_SAMPLES {
+                        row[k] += c * p[k] as f64;
+                    }
+                    any = true;
+                }
+            }
+            if any {
+                eq.add_row(&row, run.obs[i] as f64, 1.0);
+            }
+        }
+    }
+    if eq.rows == 0 {
+        return None;
+    }
+    let d = nnls_monotone_decreasing(&eq.ata, &eq.atb, NDF_SAMPLES);
+    let mut ndf = TabulatedNdf {
+        lambda_rad: FRAC_PI_2,
+        samples: [0.0; NDF_SAMPLES],
+    };
+    for k in 0..NDF_SAMPLES {
+        ndf.samples[k] = d[k] as f32;
+    }
+    ndf.normalize()?;
+    Some(ndf)
+}
+
+/// One sample for the intersection index: point, mirror direction, trace value above
+/// the point's diffuse floor.
+#[derive(Clone, Copy, Debug)]
+pub struct MirrorSample {
+    pub point: u32,
+    pub direction: Vec3,
+    pub value: f32,
+}
+
+/// Relative specular albedos (geometric mean 1 over connected points) from crossings
+/// of mirror paths. Returns `(albedo per point, number of pair equations)`.
+pub fn relative_specular_albedo(
+    n_points: usize,
+    samples: &[MirrorSample],
+    grid_n: usize,
+    max_angle_rad: f32,
+    max_per_cell: usize,
+) -> (Vec<f32>, usize) {
+    let grid = CubeMap::new(grid_n);
+    let mut cells: Vec<Vec<u32>> = vec![Vec::new(); grid.len()];
+    for (i, s) in samples.iter().enumerate() {
+        if s.value > 0.0 {
+            cells[grid.texel_of(s.direction)].push(i as u32);
+        }
+    }
+    let cos_lim = max_angle_rad.cos();
+    // Pair equations: (a, b, log(v_a / v_b)).
+    let mut eqs: Vec<(u32, u32, f32)> = Vec::new();
+    for cell in &mut cells {
+        if cell.len() > max_per_cell {
+            // Deterministic thinning: keep an evenly spaced subset.
+            let stride = cell.len() as f32 / max_per_cell as f32;
+            let kept: Vec<u32> = (0..max_per_cell)
+                .map(|k| cell[(k as f32 * stride) as usize])
+                .collect();
+            *cell = kept;
+        }
+        for x in 0..cell.len() {
+            for y in x + 1..cell.len() {
+                let a = &samples[cell[x] as usize];
+                let b = &samples[cell[y] as usize];
+                if a.point != b.point && a.direction.dot(b.direction) >= cos_lim {
+                    eqs.push((a.point, b.point, (a.value / b.value).ln()));
+                }
+            }
+        }
+    }
+    let mut adj: Vec<Vec<(u32, f32)>> = vec![Vec::new(); n_points];
+    for &(a, b, d) in &eqs {
+        adj[a as usize].push((b, d));
+        adj[b as usize].push((a, -d));
+    }
+    let mut x = vec![0.0f32; n_points];
+    for _ in 0..200 {
+        for p in 0..n_points {
+            if adj[p].is_empty() {
+                continue;
+            }
+            let s: f32 = adj[p].iter().map(|(q, d)| x[*q as usize] + d).sum();
+            x[p] = s / adj[p].len() as f32;
+        }
+    }
+    let connected: Vec<f32> = (0..n_points)
+        .filter(|&p| !adj[p].is_empty())
+        .map(|p| x[p])
+        .collect();
+    let mean = if connected.is_empty() {
+        0.0
+    } else {
+        connected.iter().sum::<f32>() / connected.len() as f32
+    };
+    let rho = (0..n_points)
+        .map(|p| {
+            if adj[p].is_empty() {
+                1.0
+            } else {
+                (x[p] - mean).exp()
+            }
+        })
+        .collect();
+    (rho, eqs.len())
+}
+
+/// `E = I`: observations back-projected to mirror directions on an `n`-texel map,
+/// each divided by its point's specular albedo and the Fresnel factor at its view angle;
+/// empty texels are filled from coarser levels (push-pull).
+pub fn back_project(n: usize, samples: &[(Vec3, Vec3, f32)]) -> CubeMap {
+    // samples: (mirror direction, observed radiance, cos(theta_o)), already divided by
+    // the specular albedo.
+    let mut sum = CubeMap::new(n);
+    let mut count = vec![0.0f32; sum.len()];
+    for (d, v, cos_o) in samples {
+        let f = fresnel_dielectric(*cos_o, FRESNEL_IOR).max(1e-3);
+        let k = sum.texel_of(*d);
+        sum.data[k] += *v / f;
+        count[k] += 1.0;
+    }
+    for (s, c) in sum.data.iter_mut().zip(&count) {
+        if *c > 0.0 {
+            *s /= *c;
+        }
+    }
+    fill_holes(sum, count)
+}
+
+fn fill_holes(map: CubeMap, count: Vec<f32>) -> CubeMap {
+    if count.iter().all(|c| *c > 0.0) || map.n == 1 {
+        return map;
+    }
+    // Coarser level from the filled texels only.
+    let n = map.n;
+    let m = n / 2;
+    let mut coarse = CubeMap::new(m);
+    let mut ccount = vec![0.0f32; coarse.len()];
+    for face in 0..6 {
+        for j in 0..n {
+            for i in 0..n {
+                let k = map.index(face, i, j);
+                if count[k] > 0.0 {
+                    let kc = coarse.index(face, i / 2, j / 2);
+                    coarse.data[kc] += map.data[k];
+                    ccount[kc] += 1.0;
+                }
+            }
+        }
+    }
+    for (s, c) in coarse.data.iter_mut().zip(&ccount) {
+        if *c > 0.0 {
+            *s /= *c;
+        }
+    }
+    let coarse = fill_holes(coarse, ccount);
+    let mut out = map;
+    let geo = CubeGeometry::new(n);
+    for k in 0..out.len() {
+        if count[k] <= 0.0 {
+            out.data[k] = coarse.lookup(geo.direction[k]);
+        }
+    }
+    out
+}
+
+/// Eq. 17: subtracts the largest diffuse reflection of the lighting from itself,
+/// `E' = E - rho'/pi integral E(w) (w_i . w) dw` with `rho'` per channel chosen so that
+/// `min E' = 0`. Returns the corrected map and `rho'`.
+pub fn diffuse_correction(env: &CubeMap) -> (CubeMap, Vec3) {
+    let src_n = env.n.min(16);
+    let src = env.resampled(src_n);
+    let irr = irradiance_map(&src, &CubeGeometry::new(src_n), env.n.min(32));
+    let geo = CubeGeometry::new(env.n);
+    let mut rho = Vec3::splat(f32::INFINITY);
+    for (k, d) in geo.direction.iter().enumerate() {
+        let e = env.data[k];
+        let i = irr.lookup(*d) / PI;
+        for c in 0..3 {
+            if i[c] > 0.0 {
+                rho[c] = rho[c].min(e[c] / i[c]);
+            }
+        }
+    }
+    let rho = Vec3::new(
+        if rho.x.is_finite() {
+            rho.x.max(0.0)
+        } else {
+            0.0
+        },
+        if rho.y.is_finite() {
+            rho.y.max(0.0)
+        } else {
+            0.0
+        },
+        if rho.z.is_finite() {
+            rho.z.max(0.0)
+        } else {
+            0.0
+        },
+    );
+    let out = CubeMap {
+        n: env.n,
+        data: geo
+            .direction
+            .iter()
+            .zip(&env.data)
+            .map(|(d, e)| (*e - rho * irr.lookup(*d) / PI).max(Vec3::ZERO))
+            .collect(),
+    };
+    (out, rho)
+}
+
+/// Luminance of an RGB observation (the NDF and the intersections work on it).
+#[inline]
+pub fn lum(v: Vec3) -> f32 {
+    luminance(v)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn trace_intersection_ratios_recover_known_relative_albedos() {
+        // Five points whose mirror paths are great circles through a shared lighting;
+        // the observed value is rho_p * E(direction).
+        let rho_true = [1.0f32, 2.0, 0.5, 4.0, 1.5];
+        let e = |d: Vec3| 1.0 + 0.5 * d.x + 0.3 * d.y * d.z + 0.8 * (d.z > 0.3) as u8 as f32;
+        let mut samples = Vec::new();
+        for (p, rho) in rho_true.iter().enumerate() {
+            let axis = Vec3::new((p as f32 * 1.3).cos(), (p as f32 * 0.7).sin(), 0.4).normalize();
+            let (t1, t2) = crate::cubemap::tangent_frame(axis);
+            for k in 0..720 {
+                let a = k as f32 / 720.0 * std::f32::consts::TAU;
+                let d = (t1 * a.cos() + t2 * a.sin()).normalize();
+                samples.push(MirrorSample {
+                    point: p as u32,
+                    direction: d,
+                    value: rho * e(d),
+                });
+            }
+        }
+        let (rho, eqs) = relative_specular_albedo(5, &samples, 32, 0.02, 64);
+        assert!(eqs > 10, "{eqs} equations");
+        // Compare up to the global scale: ratios to point 0.
+        for p in 1..5 {
+            let got = rho[p] / rho[0];
+            let want = rho_true[p] / rho_true[0];
+            assert!(
+                (got / want - 1.0).abs() < 0.05,
+                "point {p}: {got} vs {want}"
+            );
+        }
+    }
+
+    #[test]
+    fn shock_filter_1d_sharpens_a_ramp() {
+        let v: Vec<f32> = (0..60)
+            .map(|i| (((i as f32) - 30.0) / 6.0).tanh())
+            .collect();
+        let s = shock_filter_1d(&v, 0.01, 60);
+        let steep = |x: &[f32]| {
+            (1..x.len())
+                .map(|i| (x[i] - x[i - 1]).abs())
+                .fold(0.0, f32::max)
+        };
+        assert!(
+            steep(&s) > 2.0 * steep(&v),
+            "{} vs {}",
+            steep(&s),
+            steep(&v)
+        );
+        assert!((s[5] - v[5]).abs() < 0.05 && (s[55] - v[55]).abs() < 0.05);
+    }
+
+    #[test]
+    fn diffuse_correction_removes_a_constant_floor() {
+        // A lighting that is a Lambertian reflection's worth brighter everywhere: after
+        // the correction its minimum is zero and bright features survive.
+        let base = crate::envmap::Procedural::Studio.to_cubemap(16);
+        let (out, rho) = diffuse_correction(&base);
+        let min = out
+            .data
+            .iter()
+            .map(|v| v.min_element())
+            .fold(f32::INFINITY, f32::min);
+        assert!(min.abs() < 1e-4, "min {min}");
+        assert!(rho.min_element() >= 0.0);
+        let max_in = base
+            .data
+            .iter()
+            .map(|v| v.max_element())
+            .fold(0.0, f32::max);
+        let max_out = out.data.iter().map(|v| v.max_element()).fold(0.0, f32::max);
+        assert!(max_out > 0.8 * max_in);
+    }
+}
