@@ -97,6 +97,16 @@ impl ShadowTable {
         }
     }
 
+    /// [`ShadowTable::eval_cos`] with a polynomial `acos` (to about 7e-5 rad).
+    #[inline]
+    pub fn eval_cos_fast(&self, cos_theta: f32) -> f32 {
+        let theta = crate::integral::fast_acos(cos_theta.clamp(0.0, 1.0));
+        let x = theta / FRAC_PI_2 * (SHADOW_SAMPLES - 1) as f32;
+        let k = (x as usize).min(SHADOW_SAMPLES - 2);
+        let f = x - k as f32;
+        self.samples[k] * (1.0 - f) + self.samples[k + 1] * f
+    }
+
     /// `G'` at `cos(theta)`, linearly interpolated in `theta`.
     #[inline]
     pub fn eval_cos(&self, cos_theta: f32) -> f32 {

@@ -9,7 +9,7 @@
 //! `afm-gpu` implements the same trait with WGSL compute shaders; the shared test suite
 //! (`tests/` and `afm-gpu`'s tests) holds every backend to the brute-force reference.
 
-use crate::brdf::{specular_geometry, Microfacet, FRESNEL_IOR};
+use crate::brdf::{fresnel_dielectric, specular_geometry, Microfacet, FRESNEL_IOR};
 use crate::cubemap::{CubeGeometry, CubeMap};
 use glam::Vec3;
 use rayon::prelude::*;
@@ -220,12 +220,11 @@ impl Prefiltered {
             2.0 // never descend when both levels are the same
         };
         let mut acc = Vec3::ZERO;
+        let lobe = FastLobe::new(brdf, n, wo);
         let mut add = |wi: Vec3, e: Vec3, sa: f32| {
-            if let Some((theta_h, gf)) = specular_geometry(&brdf.shadow, n, wi, wo, FRESNEL_IOR) {
-                let d = brdf.ndf.eval(theta_h);
-                if d > 0.0 {
-                    acc += e * (d * gf * sa);
-                }
+            let w = lobe.weight(wi);
+            if w > 0.0 {
+                acc += e * (w * sa);
             }
         };
         let cn = cmap.n;
@@ -258,6 +257,69 @@ impl Prefiltered {
             return diffuse;
         }
         diffuse + brdf.rho_s * Self::specular_one(env, brdf, n, wo)
+    }
+}
+
+/// `acos` to about 7e-5 rad (Abramowitz and Stegun 4.4.45), several times cheaper than
+/// the libm call; the fast path's texel loops spend most of their time here otherwise.
+#[inline]
+pub fn fast_acos(x: f32) -> f32 {
+    let x = x.clamp(-1.0, 1.0);
+    let a = x.abs();
+    let r = (1.0 - a).sqrt() * (1.570_728_8 + a * (-0.212_114_4 + a * (0.074_261 - 0.018_729_3 * a)));
+    if x >= 0.0 {
+        r
+    } else {
+        std::f32::consts::PI - r
+    }
+}
+
+/// The specular integrand of one query with its per-query factors hoisted:
+/// `D(theta_h) G'(i) G'(o) F / (4 cos_o)`, i.e. [`specular_geometry`] times the NDF, with
+/// an early exit beyond the footprint and [`fast_acos`].
+struct FastLobe<'a> {
+    brdf: &'a Microfacet,
+    n: Vec3,
+    wo: Vec3,
+    cos_lambda: f32,
+    outer: f32,
+}
+
+impl<'a> FastLobe<'a> {
+    fn new(brdf: &'a Microfacet, n: Vec3, wo: Vec3) -> Self {
+        let co = n.dot(wo);
+        let outer = brdf.shadow.eval_cos(co) / (4.0 * co);
+        FastLobe {
+            brdf,
+            n,
+            wo,
+            cos_lambda: brdf.ndf.lambda_rad.cos(),
+            outer,
+        }
+    }
+
+    #[inline]
+    fn weight(&self, wi: Vec3) -> f32 {
+        let ci = self.n.dot(wi);
+        if ci <= 0.0 {
+            return 0.0;
+        }
+        let hv = wi + self.wo;
+        let len2 = hv.length_squared();
+        if len2 < 1e-12 {
+            return 0.0;
+        }
+        let inv = len2.sqrt().recip();
+        let ch = self.n.dot(hv) * inv;
+        if ch < self.cos_lambda {
+            return 0.0;
+        }
+        let d = self.brdf.ndf.eval(fast_acos(ch));
+        if d <= 0.0 {
+            return 0.0;
+        }
+        let f = fresnel_dielectric(wi.dot(hv) * inv, FRESNEL_IOR);
+        d * f * self.brdf.shadow.eval_cos_fast(ci) * self.outer
     }
 }
 

@@ -23,7 +23,7 @@ use glam::Vec3;
 use rayon::prelude::*;
 
 /// Parameters of Algorithm 1 and eq. 16 (defaults are the paper's).
-#[derive(Clone, Copy, Debug, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct WalkParams {
     /// Outer iterations `N` (100).
     pub iterations: usize,
@@ -59,7 +59,7 @@ impl Default for WalkParams {
             lambda: 0.01,
             exponent: 0.8,
             lambda_reg: 0.01,
-            max_work_per_level: 4e8,
+            max_work_per_level: 6e7,
         }
     }
 }
@@ -93,7 +93,7 @@ pub struct LightingProblem {
 }
 
 /// Statistics of one level's solve.
-#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct LevelStats {
     pub n: usize,
     pub rows: usize,

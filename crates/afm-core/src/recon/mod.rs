@@ -1,7 +1,876 @@
-//! The reconstruction of the paper's §4 (placeholder; the pipeline lands next).
+//! The reconstruction of the paper's §4: from the temporal traces of every surface point,
+//! recover each point's diffuse albedo, specular albedo and tabulated NDF, and the
+//! environment lighting, by alternating
+//!
+//! 1. [`ndf_fit`] (§4.1) NDF recovery in the temporal-gradient domain around the dominant
+//!    edges that [`edges`] detects,
+//! 2. [`albedo`] (§4.2) the robust non-negative two-variable albedo fit,
+//! 3. [`lighting`] (§4.3) the stochastic random-walk deconvolution of the lighting, coarse
+//!    to fine,
+//!
+//! after the [`init`] (§4.4) bootstrap. Each iteration ends by fixing the global scale (the
+//! lighting's mean luminance is 1, the albedos carry the rest) and white-balancing the
+//! lighting by the gray-world assumption (§5). The loop stops when the relative change of
+//! the objective (eq. 5, as the mean squared residual over the mean squared observation)
+//! falls below `Params::convergence_tol` or after `Params::iterations` iterations.
+//!
+//! The state after every iteration is a [`Checkpoint`]; a run resumed from it ends with
+//! the same result as an uninterrupted one because every random choice is seeded from
+//! `(seed, iteration)`.
+
 pub mod albedo;
 pub mod edges;
 pub mod init;
 pub mod lighting;
 pub mod ndf_fit;
 pub mod traces;
+
+use crate::brdf::{fresnel_dielectric, Microfacet, ShadowTable, FRESNEL_IOR};
+use crate::cubemap::{luminance, CubeGeometry, CubeMap};
+use crate::integral::{Lighting, Prefiltered};
+use crate::ndf::{TabulatedNdf, NDF_SAMPLES};
+use crate::result::MaterialMaps;
+use glam::Vec3;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+pub use traces::TraceSet;
+
+/// Every parameter of the reconstruction; defaults are the paper's where it gives one.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Params {
+    /// Maximum number of NDF/albedo/lighting iterations after the initialisation.
+    pub iterations: usize,
+    /// Stop when the objective changes by less than this fraction.
+    pub convergence_tol: f64,
+    pub seed: u64,
+    /// Spherical Gaussian blur before the shock filter (sr, §4.1: 0.01).
+    pub blur_sr: f32,
+    /// Shock filter convergence: relative change per step (§4.1: 1%).
+    pub shock_tol: f32,
+    pub shock_max_steps: usize,
+    /// `tau_r` as a fraction of `max r` in the first iteration (§4.1: 0.1) ...
+    pub tau_r_fraction: f32,
+    /// ... multiplied by this every iteration (§4.1: 10% lower).
+    pub tau_r_decay: f32,
+    /// Energy kept by the NDF footprint after the first estimate (§4.4: 95%).
+    pub footprint_energy: f32,
+    /// Energy defining the BRDFs' bandwidth for the coarse-to-fine halt (§4.3: 95%).
+    pub bandwidth_energy: f32,
+    /// Finest cube map of the lighting (§3: 6 x 128 x 128).
+    pub lighting_max_n: usize,
+    /// Coarsest level of the coarse-to-fine lighting solve.
+    pub lighting_min_n: usize,
+    /// Finest level used for edge detection and the NDF design.
+    pub edge_max_n: usize,
+    /// Algorithm 1 and eq. 16.
+    pub walk: lighting::WalkParams,
+    /// Points and observation rows used by the lighting solve (the highest-weighted
+    /// points, their frames evenly thinned).
+    pub lighting_points: usize,
+    pub lighting_rows: usize,
+    /// IRLS iterations of the robust albedo fit.
+    pub albedo_irls: usize,
+    /// Points with fewer valid observations are invalid (never seen well enough).
+    pub min_observations: usize,
+}
+
+impl Default for Params {
+    fn default() -> Self {
+        Params {
+            iterations: 4,
+            convergence_tol: 0.01,
+            seed: 1,
+            blur_sr: 0.01,
+            shock_tol: 0.01,
+            shock_max_steps: 30,
+            tau_r_fraction: 0.1,
+            tau_r_decay: 0.9,
+            footprint_energy: 0.95,
+            bandwidth_energy: 0.95,
+            lighting_max_n: 128,
+            lighting_min_n: 8,
+            edge_max_n: 64,
+            walk: lighting::WalkParams::default(),
+            lighting_points: 3000,
+            lighting_rows: 24000,
+            albedo_irls: 4,
+            min_observations: 8,
+        }
+    }
+}
+
+/// Receives progress reports (the CLI shows them with indicatif).
+pub trait Progress: Sync {
+    /// A stage of `total` steps starts.
+    fn stage(&self, _name: &str, _total: u64) {}
+    /// `n` steps of the current stage are done.
+    fn advance(&self, _n: u64) {}
+    /// A one-line message (iteration summaries).
+    fn message(&self, _msg: &str) {}
+}
+
+/// Discards progress.
+pub struct NoProgress;
+impl Progress for NoProgress {}
+
+/// Seconds spent per stage (the paper's breakdown: preprocessing, NDF, albedo, lighting).
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub struct StageSeconds {
+    pub preprocessing: f64,
+    pub initialisation: f64,
+    pub ndf: f64,
+    pub albedo: f64,
+    pub lighting: f64,
+}
+
+/// What one iteration did.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub struct IterationStats {
+    pub iteration: usize,
+    /// Mean squared residual over mean squared observation (eq. 5) after the iteration.
+    pub objective: f64,
+    pub relative_change: f64,
+    pub edge_texels: usize,
+    pub points_with_edges: usize,
+    pub tau_r_fraction: f32,
+    pub shock_steps: usize,
+    /// Footprint `lambda` (rad): min, median, max over valid points.
+    pub lambda_rad: [f32; 3],
+    /// 95%-energy angle of the NDFs (rad): 10th percentile, median, 90th percentile.
+    pub ndf_energy_angle_rad: [f32; 3],
+    pub lighting_levels: Vec<lighting::LevelStats>,
+    pub seconds_ndf: f64,
+    pub seconds_albedo: f64,
+    pub seconds_lighting: f64,
+}
+
+/// The per-point unknowns.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct PointState {
+    pub ndf: [f32; NDF_SAMPLES],
+    pub lambda_rad: f32,
+    pub rho_d: [f32; 3],
+    pub rho_s: [f32; 3],
+    /// Seen often enough to be solved.
+    pub seen: bool,
+    /// The footprint met a dominant edge in some iteration.
+    pub crossed_edge: bool,
+    /// `sum |grad E_s|` over the footprint in the last NDF solve (`w_c`).
+    pub edge_strength: f32,
+}
+
+impl PointState {
+    fn ndf(&self) -> TabulatedNdf {
+        TabulatedNdf {
+            lambda_rad: self.lambda_rad,
+            samples: self.ndf,
+        }
+    }
+}
+
+/// Everything needed to continue a reconstruction after an iteration.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Checkpoint {
+    pub format: String,
+    pub params: Params,
+    /// Identifies the input (point and frame counts and a checksum of the traces).
+    pub input_signature: String,
+    /// Iterations completed (0 = initialisation done).
+    pub iteration: usize,
+    pub tau_r_fraction: f32,
+    pub lighting_n: usize,
+    pub lighting: Vec<[f32; 3]>,
+    pub points: Vec<PointState>,
+    pub history: Vec<IterationStats>,
+    pub seconds: StageSeconds,
+    pub converged: bool,
+}
+
+/// Checkpoint format tag.
+pub const CHECKPOINT_FORMAT: &str = "afm-checkpoint/1";
+
+/// The outcome of a reconstruction.
+pub struct Reconstruction {
+    pub maps: MaterialMaps,
+    pub lighting: CubeMap,
+    /// Dominant edges of the last iteration (`|grad_t E_s|` where `r > tau_r`).
+    pub edges: CubeMap,
+    pub checkpoint: Checkpoint,
+}
+
+/// A signature of the traces, so a checkpoint is only resumed on the same input.
+pub fn input_signature(traces: &TraceSet) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for (v, ok) in traces.radiance.iter().zip(&traces.valid).step_by(7) {
+        for x in [v.x, v.y, v.z, *ok as u8 as f32] {
+            h ^= x.to_bits() as u64;
+            h = h.wrapping_mul(0x100_0000_01b3);
+        }
+    }
+    format!("{}x{}:{h:016x}", traces.n_points(), traces.n_frames())
+}
+
+/// Checks that a capture can be solved at all; the error says why not.
+pub fn check_solvable(traces: &TraceSet, params: &Params) -> crate::Result<()> {
+    let nf = traces.n_frames();
+    if nf < 8 {
+        return Err(crate::Error::invalid(format!(
+            "the capture has {nf} frames; appearance-from-motion needs a sequence (at least 8, typically hundreds)"
+        )));
+    }
+    let r0 = traces.rotation(0);
+    let max_angle = (1..nf)
+        .map(|f| {
+            let q = glam::Quat::from_mat3(&(traces.rotation(f) * r0.transpose()));
+            q.angle_between(glam::Quat::IDENTITY)
+        })
+        .fold(0.0f32, f32::max);
+    if max_angle < 5f32.to_radians() {
+        return Err(crate::Error::invalid(format!(
+            "the object turns by at most {:.2} degrees over the capture: no motion, so no temporal traces to solve from",
+            max_angle.to_degrees()
+        )));
+    }
+    let seen = (0..traces.n_points())
+        .filter(|&p| traces.count_valid(p) >= params.min_observations)
+        .count();
+    if seen == 0 {
+        return Err(crate::Error::invalid(format!(
+            "no surface point is seen in {} or more frames (check the poses, the camera and the mesh scale)",
+            params.min_observations
+        )));
+    }
+    Ok(())
+}
+
+fn mirror(n: Vec3, v: Vec3) -> Vec3 {
+    (2.0 * n.dot(v) * n - v).normalize()
+}
+
+fn percentile(mut v: Vec<f32>, q: f32) -> f32 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[((v.len() - 1) as f32 * q).round() as usize]
+}
+
+/// The reconstruction driver.
+pub struct Solver<'a> {
+    pub traces: &'a TraceSet,
+    pub params: Params,
+    progress: &'a dyn Progress,
+    delta: edges::DeltaRotations,
+}
+
+impl<'a> Solver<'a> {
+    /// A solver over `traces`.
+    pub fn new(traces: &'a TraceSet, params: Params, progress: &'a dyn Progress) -> Self {
+        let rots: Vec<glam::Mat3> = (0..traces.n_frames()).map(|f| traces.rotation(f)).collect();
+        let delta = edges::DeltaRotations::new(&rots, 0.2f32.to_radians());
+        Solver {
+            traces,
+            params,
+            progress,
+            delta,
+        }
+    }
+
+    fn material(p: &PointState, shadow: bool) -> Microfacet {
+        let ndf = p.ndf();
+        let sh = if shadow {
+            ShadowTable::from_ndf(&ndf)
+        } else {
+            ShadowTable::none()
+        };
+        Microfacet::with_shadow(Vec3::from_array(p.rho_d), Vec3::from_array(p.rho_s), ndf, sh)
+    }
+
+    /// Runs the initialisation (§4.4) and the first lighting solve.
+    pub fn initialise(&self) -> crate::Result<Checkpoint> {
+        check_solvable(self.traces, &self.params)?;
+        let t0 = Instant::now();
+        let tr = self.traces;
+        let nf = tr.n_frames();
+        let np = tr.n_points();
+        self.progress.stage("initialisation: first NDFs", np as u64);
+        let mut points: Vec<PointState> = (0..np)
+            .into_par_iter()
+            .map(|p| {
+                let seen = tr.count_valid(p) >= self.params.min_observations;
+                let mut runs: init::TraceRuns = Vec::new();
+                let mut cur = Vec::new();
+                for f in 0..nf {
+                    let i = tr.index(p, f);
+                    if tr.valid[i] {
+                        cur.push((init::lum(tr.radiance[i]), mirror(tr.normal_world(p, f), tr.view_world(p, f))));
+                    } else if !cur.is_empty() {
+                        runs.push(std::mem::take(&mut cur));
+                    }
+                }
+                if !cur.is_empty() {
+                    runs.push(cur);
+                }
+                let first = if seen {
+                    init::initial_ndf(&runs, self.params.shock_tol, self.params.tau_r_fraction)
+                } else {
+                    None
+                };
+                self.progress.advance(1);
+                let (ndf, crossed) = match first {
+                    Some(ndf) => {
+                        let lambda = (1.2 * ndf.energy_angle_rad(self.params.footprint_energy))
+                            .clamp(0.02, std::f32::consts::FRAC_PI_2);
+                        (ndf.with_lambda(lambda), true)
+                    }
+                    None => (TabulatedNdf::beckmann(0.3), false),
+                };
+                PointState {
+                    ndf: ndf.samples,
+                    lambda_rad: ndf.lambda_rad,
+                    rho_d: [0.0; 3],
+                    rho_s: [1.0; 3],
+                    seen,
+                    crossed_edge: crossed,
+                    edge_strength: if crossed { 1.0 } else { 0.0 },
+                }
+            })
+            .collect();
+        // Relative specular albedos from intersecting traces.
+        let samples: Vec<init::MirrorSample> = (0..np)
+            .into_par_iter()
+            .flat_map_iter(|p| {
+                let mut out = Vec::new();
+                if !points[p].crossed_edge {
+                    return out;
+                }
+                let vals: Vec<(usize, f32)> = (0..nf)
+                    .filter(|&f| tr.valid[tr.index(p, f)])
+                    .map(|f| (f, init::lum(tr.radiance[tr.index(p, f)])))
+                    .collect();
+                let floor = vals.iter().map(|v| v.1).fold(f32::INFINITY, f32::min);
+                let stride = (vals.len() / 120).max(1);
+                for &(f, v) in vals.iter().step_by(stride) {
+                    out.push(init::MirrorSample {
+                        point: p as u32,
+                        direction: mirror(tr.normal_world(p, f), tr.view_world(p, f)),
+                        value: v - floor,
+                    });
+                }
+                out
+            })
+            .collect();
+        let (rel, _eqs) = init::relative_specular_albedo(np, &samples, 32, 0.03, 48);
+        for (p, r) in points.iter_mut().zip(&rel) {
+            p.rho_s = [*r; 3];
+        }
+        // Initial lighting E = I, then Algorithm 1 coarse to fine.
+        let n0 = self.params.lighting_min_n;
+        let bp: Vec<(Vec3, Vec3, f32)> = (0..np)
+            .filter(|&p| points[p].crossed_edge)
+            .flat_map(|p| {
+                let rho = points[p].rho_s[0].max(1e-6);
+                (0..nf).step_by(3).filter_map(move |f| {
+                    let i = tr.index(p, f);
+                    if !tr.valid[i] {
+                        return None;
+                    }
+                    let n = tr.normal_world(p, f);
+                    let v = tr.view_world(p, f);
+                    Some((mirror(n, v), tr.radiance[i] / rho, n.dot(v)))
+                })
+            })
+            .collect();
+        let e0 = init::back_project(n0, &bp);
+        let init_secs = t0.elapsed().as_secs_f64();
+        let mut ck = Checkpoint {
+            format: CHECKPOINT_FORMAT.into(),
+            params: self.params.clone(),
+            input_signature: input_signature(tr),
+            iteration: 0,
+            tau_r_fraction: self.params.tau_r_fraction,
+            lighting_n: e0.n,
+            lighting: e0.data.iter().map(|v| v.to_array()).collect(),
+            points,
+            history: Vec::new(),
+            seconds: StageSeconds {
+                initialisation: init_secs,
+                ..Default::default()
+            },
+            converged: false,
+        };
+        let t1 = Instant::now();
+        let (env, levels) = self.solve_lighting(&ck, &e0, false, 0)?;
+        // Eq. 17: the diffuse reflection baked into the lighting (rho_d = 0 so far).
+        let (env, _rho) = init::diffuse_correction(&env);
+        self.set_lighting(&mut ck, env);
+        ck.seconds.lighting += t1.elapsed().as_secs_f64();
+        let objective = self.objective(&ck);
+        ck.history.push(IterationStats {
+            iteration: 0,
+            objective,
+            lighting_levels: levels,
+            seconds_lighting: t1.elapsed().as_secs_f64(),
+            ..Default::default()
+        });
+        self.progress.message(&format!("initialisation: objective {objective:.4}"));
+        Ok(ck)
+    }
+
+    /// Normalises the lighting (mean luminance 1, gray-world white balance) and rescales
+    /// the albedos so that every prediction is unchanged.
+    fn set_lighting(&self, ck: &mut Checkpoint, env: CubeMap) {
+        let geo = CubeGeometry::new(env.n);
+        let total = env.integral(&geo) / (4.0 * std::f32::consts::PI);
+        let mean_lum = luminance(total).max(1e-12);
+        // Per channel: E_c -> E_c * s_c with s_c = 1 / total_c (each channel's mean 1,
+        // hence luminance 1 and gray), albedo_c -> albedo_c / s_c.
+        let s = Vec3::new(
+            1.0 / total.x.max(1e-12 * mean_lum),
+            1.0 / total.y.max(1e-12 * mean_lum),
+            1.0 / total.z.max(1e-12 * mean_lum),
+        );
+        ck.lighting_n = env.n;
+        ck.lighting = env.data.iter().map(|v| (*v * s).to_array()).collect();
+        for p in &mut ck.points {
+            p.rho_d = (Vec3::from_array(p.rho_d) / s).to_array();
+            p.rho_s = (Vec3::from_array(p.rho_s) / s).to_array();
+        }
+    }
+
+    fn lighting_map(ck: &Checkpoint) -> CubeMap {
+        CubeMap {
+            n: ck.lighting_n,
+            data: ck.lighting.iter().map(|v| Vec3::from_array(*v)).collect(),
+        }
+    }
+
+    /// The lighting weight `w(x) = w_c w_d w_s` of eq. 16 per point (0 for points that
+    /// cannot inform the lighting).
+    fn lighting_weights(ck: &Checkpoint) -> Vec<f32> {
+        let f0 = fresnel_dielectric(1.0, FRESNEL_IOR);
+        let max_c = ck
+            .points
+            .iter()
+            .map(|p| p.edge_strength)
+            .fold(0.0f32, f32::max)
+            .max(1e-12);
+        ck.points
+            .iter()
+            .map(|p| {
+                if !p.seen || !p.crossed_edge {
+                    return 0.0;
+                }
+                let w_c = p.edge_strength / max_c;
+                let sigma = p.ndf().std_dev_rad().max(1e-3);
+                let w_d = 1.0 / sigma;
+                // rho_s multiplies a lobe that reflects about F(0) (1.7% at IOR 1.3), so
+                // the specular share of the reflected energy is rho_s F0 / (rho_s F0 + rho_d).
+                let s = luminance(Vec3::from_array(p.rho_s)) * f0;
+                let d = luminance(Vec3::from_array(p.rho_d));
+                let w_s = if s + d > 0.0 { s / (s + d) } else { 0.0 };
+                w_c * w_d * w_s
+            })
+            .collect()
+    }
+
+    /// The finest lighting level worth solving for: where the texel edge reaches half the
+    /// 95%-energy angle of the sharpest tenth of the NDFs (§4.3's bandwidth halt).
+    fn lighting_finest_n(&self, ck: &Checkpoint) -> usize {
+        let angles: Vec<f32> = ck
+            .points
+            .iter()
+            .filter(|p| p.seen && p.crossed_edge)
+            .map(|p| p.ndf().energy_angle_rad(self.params.bandwidth_energy))
+            .collect();
+        let a = percentile(angles, 0.1).max(1e-3);
+        // Incoming-direction lobes are about twice as wide as the NDF.
+        let needed = (std::f32::consts::FRAC_PI_2 / a).ceil() as usize;
+        needed
+            .next_power_of_two()
+            .clamp(self.params.lighting_min_n, self.params.lighting_max_n)
+    }
+
+    /// §4.3: Algorithm 1 coarse to fine from `start` (any level).
+    fn solve_lighting(
+        &self,
+        ck: &Checkpoint,
+        start: &CubeMap,
+        remove_diffuse: bool,
+        iteration: usize,
+    ) -> crate::Result<(CubeMap, Vec<lighting::LevelStats>)> {
+        let tr = self.traces;
+        let nf = tr.n_frames();
+        let weights = Self::lighting_weights(ck);
+        let mut order: Vec<usize> = (0..ck.points.len()).filter(|&p| weights[p] > 0.0).collect();
+        order.sort_by(|&a, &b| weights[b].total_cmp(&weights[a]).then(a.cmp(&b)));
+        order.truncate(self.params.lighting_points);
+        if order.is_empty() {
+            return Ok((start.clone(), Vec::new()));
+        }
+        let shadow = iteration > 0;
+        let materials: Vec<Microfacet> = order.iter().map(|&p| Self::material(&ck.points[p], shadow)).collect();
+        let prev = Lighting::new(start.resampled(start.n.next_power_of_two().max(1)));
+        let total_obs: usize = order.iter().map(|&p| tr.count_valid(p)).sum();
+        let stride = total_obs.div_ceil(self.params.lighting_rows).max(1);
+        let wmax = order.iter().map(|&p| weights[p]).fold(0.0f32, f32::max);
+        let mut obs = Vec::new();
+        for (m, &p) in order.iter().enumerate() {
+            let rho_d = Vec3::from_array(ck.points[p].rho_d);
+            let mut k = 0usize;
+            for f in 0..nf {
+                let i = tr.index(p, f);
+                if !tr.valid[i] {
+                    continue;
+                }
+                k += 1;
+                if (k + m) % stride != 0 {
+                    continue;
+                }
+                let n = tr.normal_world(p, f);
+                let v = tr.view_world(p, f);
+                let diffuse = if remove_diffuse {
+                    rho_d * prev.irradiance(n) / std::f32::consts::PI
+                } else {
+                    Vec3::ZERO
+                };
+                obs.push(lighting::LightingObservation {
+                    normal_world: n,
+                    view_world: v,
+                    specular_observed: (tr.radiance[i] - diffuse).max(Vec3::ZERO),
+                    weight: weights[p] / wmax,
+                    material: m as u32,
+                });
+            }
+        }
+        let finest = self.lighting_finest_n(ck);
+        let mut n = self.params.lighting_min_n.min(finest);
+        let mut env = start.resampled(n);
+        let mut stats = Vec::new();
+        let sigma = 0.5
+            * percentile(materials.iter().map(|m| m.ndf.lambda_rad).collect(), 0.5)
+                .max(std::f32::consts::FRAC_PI_2 / n as f32);
+        loop {
+            self.progress.stage(&format!("lighting {n}x{n}"), 1);
+            let problem = lighting::LightingProblem::new(n, obs.clone(), &materials);
+            let seed = self.params.seed ^ ((iteration as u64) << 32) ^ n as u64;
+            let tl = Instant::now();
+            let (solved, st) = problem.solve(&env, &self.params.walk, sigma, seed);
+            self.progress.advance(1);
+            self.progress.message(&format!(
+                "  lighting level {n}: {} rows, {} kernel entries, {} outer iterations, objective {:.4} -> {:.4}, {:.1}s",
+                st.rows, st.kernel_entries, st.outer_iterations, st.objective_before, st.objective_after, tl.elapsed().as_secs_f64()
+            ));
+            stats.push(st);
+            env = solved;
+            if n >= finest {
+                break;
+            }
+            n *= 2;
+            env = env.upsample();
+        }
+        Ok((env, stats))
+    }
+
+    /// Eq. 5 as mean squared residual over mean squared observation, on an evenly spaced
+    /// subset of at most 1,500 valid points.
+    pub fn objective(&self, ck: &Checkpoint) -> f64 {
+        let tr = self.traces;
+        let env = Lighting::new(Self::lighting_map(ck));
+        let valid: Vec<usize> = (0..ck.points.len()).filter(|&p| ck.points[p].seen).collect();
+        let stride = valid.len().div_ceil(1500).max(1);
+        let sums: Vec<(f64, f64)> = valid
+            .par_iter()
+            .step_by(stride)
+            .map(|&p| {
+                let m = Self::material(&ck.points[p], ck.iteration > 0);
+                let (mut r2, mut i2) = (0.0f64, 0.0f64);
+                for f in 0..tr.n_frames() {
+                    let i = tr.index(p, f);
+                    if !tr.valid[i] {
+                        continue;
+                    }
+                    let l = Prefiltered::eval_one(&env, &m, tr.normal_world(p, f), tr.view_world(p, f));
+                    r2 += (tr.radiance[i] - l).length_squared() as f64;
+                    i2 += tr.radiance[i].length_squared() as f64;
+                }
+                (r2, i2)
+            })
+            .collect();
+        let (r2, i2) = sums.iter().fold((0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+        if i2 > 0.0 {
+            r2 / i2
+        } else {
+            0.0
+        }
+    }
+
+    /// §4.1 for every point: edges of the current lighting, then the NNLS solves.
+    fn ndf_stage(&self, ck: &mut Checkpoint, stats: &mut IterationStats) -> CubeMap {
+        let tr = self.traces;
+        let nf = tr.n_frames();
+        let env = Self::lighting_map(ck);
+        let ng = env.n.min(self.params.edge_max_n);
+        let lum = edges::luminance_map(&env.resampled(ng));
+        let (enhanced, steps) = edges::enhance(&lum, self.params.blur_sr, self.params.shock_tol, self.params.shock_max_steps);
+        stats.shock_steps = steps;
+        let geo = CubeGeometry::new(ng);
+        let index = CubeMap::new(edges::EDGE_INDEX_N);
+        let index_geo = CubeGeometry::new(edges::EDGE_INDEX_N);
+        // Footprint buckets: lambda rounded to half-octaves.
+        let bucket_of = |lambda: f32| -> i32 { (lambda.max(1e-3).log2() * 2.0).round() as i32 };
+        let mut buckets: Vec<i32> = ck.points.iter().filter(|p| p.seen).map(|p| bucket_of(p.lambda_rad)).collect();
+        buckets.sort_unstable();
+        buckets.dedup();
+        let grads: Vec<Vec<f32>> = self
+            .delta
+            .rotations
+            .iter()
+            .map(|rd| edges::temporal_gradient(&enhanced, &geo, *rd))
+            .collect();
+        let mut edge_sets = Vec::new();
+        let mut edge_vis = vec![0.0f32; geo.len()];
+        let mut edge_texels = 0;
+        for &b in &buckets {
+            let radius = 2f32.powf(b as f32 / 2.0).min(std::f32::consts::FRAC_PI_2);
+            // Coherence on a level where the footprint spans a few texels at most ~16.
+            let nr = ((8.0 / radius).ceil() as usize).next_power_of_two().clamp(8, ng);
+            let rgeo = CubeGeometry::new(nr);
+            let rs: Vec<Vec<f32>> = if nr == ng {
+                grads.iter().map(|g| edges::coherence(g, &geo, radius)).collect()
+            } else {
+                let coarse = enhanced.resampled(nr);
+                self.delta
+                    .rotations
+                    .iter()
+                    .map(|rd| {
+                        let g = edges::temporal_gradient(&coarse, &rgeo, *rd);
+                        let r = edges::coherence(&g, &rgeo, radius);
+                        let rmap = CubeMap {
+                            n: nr,
+                            data: r.iter().map(|v| Vec3::splat(*v)).collect(),
+                        };
+                        geo.direction.iter().map(|d| rmap.lookup_nearest(*d).x).collect()
+                    })
+                    .collect()
+            };
+            let rmax = rs.iter().flatten().cloned().fold(0.0f32, f32::max);
+            let tau = ck.tau_r_fraction * rmax;
+            let mut mask = vec![false; geo.len()];
+            for (r, g) in rs.iter().zip(&grads) {
+                for k in 0..geo.len() {
+                    if r[k] > tau && g[k] != 0.0 {
+                        mask[k] = true;
+                        edge_vis[k] = edge_vis[k].max(g[k].abs());
+                    }
+                }
+            }
+            let set = edges::EdgeSet::from_mask(&mask, &geo, &index);
+            edge_texels += set.len();
+            edge_sets.push((b, set));
+        }
+        stats.edge_texels = edge_texels;
+        self.progress.stage("NDF (eq. 10)", ck.points.len() as u64);
+        let shadow_prev = true;
+        let fits: Vec<Option<ndf_fit::NdfFit>> = ck
+            .points
+            .par_iter()
+            .enumerate()
+            .map(|(p, ps)| {
+                self.progress.advance(1);
+                if !ps.seen {
+                    return None;
+                }
+                let b = bucket_of(ps.lambda_rad);
+                let set = &edge_sets.iter().find(|(bb, _)| *bb == b)?.1;
+                let mut pairs = Vec::new();
+                for f in 0..nf.saturating_sub(1) {
+                    let (i0, i1) = (tr.index(p, f), tr.index(p, f + 1));
+                    if !(tr.valid[i0] && tr.valid[i1]) {
+                        continue;
+                    }
+                    pairs.push(ndf_fit::PairObservation {
+                        normal_world: tr.normal_world(p, f),
+                        view_world: tr.view_world(p, f),
+                        next_mirror_world: mirror(tr.normal_world(p, f + 1), tr.view_world(p, f + 1)),
+                        gradient: init::lum(tr.radiance[i1]) - init::lum(tr.radiance[i0]),
+                    });
+                }
+                let shadow = if shadow_prev {
+                    ShadowTable::from_ndf(&ps.ndf())
+                } else {
+                    ShadowTable::none()
+                };
+                ndf_fit::fit_point(&pairs, &enhanced, set, &geo, &index_geo, ps.lambda_rad, &shadow)
+            })
+            .collect();
+        let mut with_edges = 0;
+        for (ps, fit) in ck.points.iter_mut().zip(fits) {
+            match fit {
+                Some(fit) => {
+                    with_edges += 1;
+                    ps.crossed_edge = true;
+                    ps.edge_strength = fit.edge_strength;
+                    if let Some(ndf) = fit.ndf {
+                        ps.ndf = ndf.samples;
+                    }
+                }
+                None => ps.edge_strength = 0.0,
+            }
+        }
+        stats.points_with_edges = with_edges;
+        CubeMap {
+            n: ng,
+            data: edge_vis.iter().map(|v| Vec3::splat(*v)).collect(),
+        }
+    }
+
+    /// §4.2 for every point.
+    fn albedo_stage(&self, ck: &mut Checkpoint) {
+        let tr = self.traces;
+        let env = Lighting::new(Self::lighting_map(ck));
+        self.progress.stage("albedo (eq. 15)", ck.points.len() as u64);
+        let irls = self.params.albedo_irls;
+        let shadow = ck.iteration > 0 || !ck.history.is_empty();
+        let out: Vec<Option<(Vec3, Vec3)>> = ck
+            .points
+            .par_iter()
+            .enumerate()
+            .map(|(p, ps)| {
+                self.progress.advance(1);
+                if !ps.seen {
+                    return None;
+                }
+                let m = Self::material(ps, shadow);
+                let obs: Vec<albedo::AlbedoObservation> = (0..tr.n_frames())
+                    .filter(|&f| tr.valid[tr.index(p, f)])
+                    .map(|f| {
+                        let n = tr.normal_world(p, f);
+                        let v = tr.view_world(p, f);
+                        albedo::AlbedoObservation {
+                            observed: tr.radiance[tr.index(p, f)],
+                            diffuse_trace: env.irradiance(n) / std::f32::consts::PI,
+                            specular_trace: Prefiltered::specular_one(&env, &m, n, v),
+                        }
+                    })
+                    .collect();
+                let (d, s, _) = albedo::fit_albedo(&obs, irls);
+                Some((d, s))
+            })
+            .collect();
+        for (ps, o) in ck.points.iter_mut().zip(out) {
+            if let Some((d, s)) = o {
+                ps.rho_d = d.to_array();
+                ps.rho_s = s.to_array();
+            }
+        }
+    }
+
+    /// One NDF / albedo / lighting iteration; returns the edge map it detected.
+    pub fn iterate(&self, ck: &mut Checkpoint) -> crate::Result<CubeMap> {
+        let it = ck.iteration + 1;
+        let mut stats = IterationStats {
+            iteration: it,
+            tau_r_fraction: ck.tau_r_fraction,
+            ..Default::default()
+        };
+        let t = Instant::now();
+        let edges = self.ndf_stage(ck, &mut stats);
+        stats.seconds_ndf = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        self.albedo_stage(ck);
+        stats.seconds_albedo = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let start = Self::lighting_map(ck);
+        let (env, levels) = self.solve_lighting(ck, &start, true, it)?;
+        self.set_lighting(ck, env);
+        stats.seconds_lighting = t.elapsed().as_secs_f64();
+        stats.lighting_levels = levels;
+        ck.iteration = it;
+        ck.tau_r_fraction *= self.params.tau_r_decay;
+        ck.seconds.ndf += stats.seconds_ndf;
+        ck.seconds.albedo += stats.seconds_albedo;
+        ck.seconds.lighting += stats.seconds_lighting;
+        stats.objective = self.objective(ck);
+        let prev = ck.history.last().map(|h| h.objective).unwrap_or(f64::INFINITY);
+        stats.relative_change = if prev.is_finite() && prev > 0.0 {
+            (prev - stats.objective).abs() / prev
+        } else {
+            1.0
+        };
+        let valid: Vec<&PointState> = ck.points.iter().filter(|p| p.seen && p.crossed_edge).collect();
+        let lambdas: Vec<f32> = valid.iter().map(|p| p.lambda_rad).collect();
+        stats.lambda_rad = [
+            percentile(lambdas.clone(), 0.0),
+            percentile(lambdas.clone(), 0.5),
+            percentile(lambdas, 1.0),
+        ];
+        let e95: Vec<f32> = valid.iter().map(|p| p.ndf().energy_angle_rad(0.95)).collect();
+        stats.ndf_energy_angle_rad = [
+            percentile(e95.clone(), 0.1),
+            percentile(e95.clone(), 0.5),
+            percentile(e95, 0.9),
+        ];
+        if it >= 2 && stats.relative_change < self.params.convergence_tol {
+            ck.converged = true;
+        }
+        self.progress.message(&format!(
+            "iteration {it}: objective {:.5} (change {:.2}%), {} points crossed {} edge texels, NDF {:.1}s albedo {:.1}s lighting {:.1}s",
+            stats.objective,
+            100.0 * stats.relative_change,
+            stats.points_with_edges,
+            stats.edge_texels,
+            stats.seconds_ndf,
+            stats.seconds_albedo,
+            stats.seconds_lighting
+        ));
+        ck.history.push(stats);
+        Ok(edges)
+    }
+
+    /// The result maps of a checkpoint. A final albedo fit under the final lighting makes
+    /// the albedos consistent with it.
+    pub fn finish(&self, mut ck: Checkpoint, edges: CubeMap) -> Reconstruction {
+        let t = Instant::now();
+        if ck.iteration > 0 {
+            self.albedo_stage(&mut ck);
+        }
+        ck.seconds.albedo += t.elapsed().as_secs_f64();
+        let tr = self.traces;
+        let layout = tr.points.layout;
+        let mut maps = MaterialMaps::new(layout);
+        let weights = Self::lighting_weights(&ck);
+        let wmax = weights.iter().cloned().fold(0.0f32, f32::max).max(1e-12);
+        for (p, ps) in ck.points.iter().enumerate() {
+            let t = tr.points.map_index[p] as usize;
+            let ndf = ps.ndf();
+            maps.diffuse_albedo[t] = ps.rho_d;
+            maps.specular_albedo[t] = ps.rho_s;
+            maps.ndf[t] = ps.ndf;
+            maps.ndf_lambda_rad[t] = ps.lambda_rad;
+            maps.roughness[t] = [ndf.fit_ggx_alpha(), ndf.fit_beckmann_m()];
+            maps.valid[t] = ps.seen && ps.crossed_edge;
+            maps.confidence[t] = weights[p] / wmax;
+        }
+        let lighting = Self::lighting_map(&ck).resampled(self.params.lighting_max_n);
+        Reconstruction {
+            maps,
+            lighting,
+            edges,
+            checkpoint: ck,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn percentile_picks_order_statistics() {
+        assert_eq!(percentile(vec![3.0, 1.0, 2.0], 0.0), 1.0);
+        assert_eq!(percentile(vec![3.0, 1.0, 2.0], 0.5), 2.0);
+        assert_eq!(percentile(vec![3.0, 1.0, 2.0], 1.0), 3.0);
+    }
+}

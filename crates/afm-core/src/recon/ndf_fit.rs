@@ -32,7 +32,9 @@ use glam::{Quat, Vec3};
 /// What one point's NDF solve produced.
 #[derive(Clone, Copy, Debug)]
 pub struct NdfFit {
-    pub ndf: TabulatedNdf,
+    /// The normalised NDF; `None` where the gradients carry no specular signal (`Dbar = 0`,
+    /// e.g. a diffuse point): the footprint met edges, but the shape is unconstrained.
+    pub ndf: Option<TabulatedNdf>,
     /// Projected integral of `Dbar` (luminance specular albedo implied by the gradients).
     pub rho_s_lum: f32,
     /// Frame pairs whose footprint met an edge.
@@ -55,8 +57,7 @@ pub struct PairObservation {
     pub gradient: f32,
 }
 
-/// Solves eq. 10 for one point; `None` if no frame pair's footprint met an edge or the
-/// solution is zero. `enhanced` is the shock-filtered luminance `E_s` at the level of
+/// Solves eq. 10 for one point; `None` if no frame pair's footprint met an edge. `enhanced` is the shock-filtered luminance `E_s` at the level of
 /// `geo`; `edges` the dominant-edge texels for this point's footprint.
 pub fn fit_point(
     pairs: &[PairObservation],
@@ -112,10 +113,10 @@ pub fn fit_point(
     for k in 0..NDF_SAMPLES {
         ndf.samples[k] = d[k] as f32;
     }
-    let rho = ndf.normalize()?;
+    let rho = ndf.normalize();
     Some(NdfFit {
-        ndf,
-        rho_s_lum: rho,
+        ndf: rho.map(|_| ndf),
+        rho_s_lum: rho.unwrap_or(0.0),
         rows,
         edge_strength: strength,
     })
@@ -181,7 +182,7 @@ mod tests {
         for i in 0..200 {
             let t = (i as f32 + 0.5) / 200.0 * lambda;
             let w = (t.sin() * t.cos()) as f64;
-            num += w * ((fit.ndf.eval(t) - truth_ndf.eval(t)) as f64).powi(2);
+            num += w * ((fit.ndf.unwrap().eval(t) - truth_ndf.eval(t)) as f64).powi(2);
             den += w * (truth_ndf.eval(t) as f64).powi(2);
         }
         let err = (num / den).sqrt();
