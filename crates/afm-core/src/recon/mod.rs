@@ -61,6 +61,10 @@ pub struct Params {
     pub lighting_max_n: usize,
     /// Coarsest level of the coarse-to-fine lighting solve.
     pub lighting_min_n: usize,
+    /// The coarse-to-fine solve goes at least this fine even where the current NDFs'
+    /// bandwidth would halt it earlier: early NDF estimates are too broad, and a lighting
+    /// halted at their bandwidth would keep them so (the sharpness/blur ambiguity of §4).
+    pub lighting_floor_n: usize,
     /// Finest level used for edge detection and the NDF design.
     pub edge_max_n: usize,
     /// Algorithm 1 and eq. 16.
@@ -90,6 +94,7 @@ impl Default for Params {
             bandwidth_energy: 0.95,
             lighting_max_n: 128,
             lighting_min_n: 8,
+            lighting_floor_n: 8,
             edge_max_n: 64,
             walk: lighting::WalkParams::default(),
             lighting_points: 3000,
@@ -489,6 +494,7 @@ impl<'a> Solver<'a> {
         let needed = (std::f32::consts::FRAC_PI_2 / a).ceil() as usize;
         needed
             .next_power_of_two()
+            .max(self.params.lighting_floor_n)
             .clamp(self.params.lighting_min_n, self.params.lighting_max_n)
     }
 
