@@ -1,1 +1,32 @@
-//! placeholder
+//! # afm-capture
+//!
+//! Driving the rotation stage of an afm ("Appearance-from-Motion", Dong et al. 2014)
+//! capture: one [`RotationStage`] trait with backends for a Directed Perception PTU-D46
+//! pan-tilt unit ([`ptu::PtuD46`]), a GRBL 1.1 turntable ([`grbl::Grbl`]) and an in-process
+//! simulation ([`sim::SimStage`]); a port-spec parser ([`open_stage`]); rotation plans
+//! ([`plan`]); and a step-and-shoot acquisition loop that can be resumed
+//! ([`acquire::step_and_shoot`]).
+//!
+//! Rule kept by every backend: a pose is never reported as known when it is not. Angles come
+//! from querying the controller after it stopped, never from what was commanded, and after
+//! any error on the wire the pose is unknown until queried again.
+//!
+//! The serial backends are tested against firmware emulators on pseudo-terminals
+//! ([`emulator`], also available to the CLI with the `emulators` feature).
+
+pub mod acquire;
+#[cfg(any(test, feature = "emulators"))]
+pub mod emulator;
+pub mod error;
+pub mod grbl;
+mod link;
+pub mod plan;
+pub mod ptu;
+pub mod sim;
+pub mod spec;
+pub mod stage;
+
+pub use acquire::{step_and_shoot, FrameRecord, ShootOptions, Summary};
+pub use error::{Error, Result};
+pub use spec::{open_stage, StageSpec};
+pub use stage::{Angles, Axes, Limits, Resolution, RotationStage};
