@@ -860,6 +860,43 @@ fn read_prop(body: &mut PlyBody, p: &PlyProperty) -> std::result::Result<f64, St
     }
 }
 
+impl Mesh {
+    /// Writes the mesh as a Wavefront OBJ file, atomically: `v` (and `vt` where the mesh has
+    /// UVs, OBJ convention v up) and `vn` lines, one per vertex, and faces that use the same
+    /// 1-based index for every attribute (`f a/a/a`, or `f a//a` without UVs). Coordinates
+    /// are written with the shortest decimal that reads back to the same `f32`, so
+    /// [`Mesh::load`] returns the same triangles with the same attributes; it may renumber
+    /// the vertices (the OBJ loader numbers them in order of first use by a face and drops
+    /// unused ones), so write, then load, where vertex indices must match the file.
+    pub fn write_obj(&self, path: &Path) -> Result<()> {
+        use std::fmt::Write as _;
+        let mut s = String::with_capacity(self.positions.len() * 96 + self.indices.len() * 40);
+        s.push_str("# written by afm\n");
+        // Writing into a String cannot fail.
+        for p in &self.positions {
+            let _ = writeln!(s, "v {} {} {}", p.x, p.y, p.z);
+        }
+        if let Some(uvs) = &self.uvs {
+            for t in uvs {
+                let _ = writeln!(s, "vt {} {}", t.x, t.y);
+            }
+        }
+        for n in &self.normals {
+            let _ = writeln!(s, "vn {} {} {}", n.x, n.y, n.z);
+        }
+        let with_uv = self.uvs.is_some();
+        for t in &self.indices {
+            let [a, b, c] = t.map(|i| i as u64 + 1);
+            let _ = if with_uv {
+                writeln!(s, "f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}")
+            } else {
+                writeln!(s, "f {a}//{a} {b}//{b} {c}//{c}")
+            };
+        }
+        crate::io::atomic_write(path, s.as_bytes())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -409,6 +409,241 @@ impl SynthScene {
     }
 }
 
+/// Reads a texture as linear RGB for [`MaterialLayout::DiffuseTexture`]: OpenEXR and
+/// Radiance HDR files are linear as stored; 8- and 16-bit images (PNG, JPEG, TIFF) are
+/// sRGB-decoded; float TIFFs are linear. Returns `(width, height, texels)`, top row first.
+pub fn load_texture_linear(path: &std::path::Path) -> crate::Result<(u32, u32, Vec<Vec3>)> {
+    let bytes = std::fs::read(path).map_err(|e| crate::Error::io(path, e))?;
+    if bytes.starts_with(&[0x76, 0x2f, 0x31, 0x01]) || bytes.starts_with(b"#?") {
+        let img = crate::io::read_rgb_f32(path)?;
+        let texels = img.data.iter().map(|p| Vec3::from_array(*p)).collect();
+        return Ok((img.width, img.height, texels));
+    }
+    let img = image::load_from_memory(&bytes)
+        .map_err(|e| crate::Error::format(path, format!("cannot decode texture image: {e}")))?;
+    let (w, h) = (img.width(), img.height());
+    if w == 0 || h == 0 {
+        return Err(crate::Error::format(path, "texture image is empty"));
+    }
+    let color = img.color();
+    let bytes_per_sample = color.bytes_per_pixel() / color.channel_count().max(1);
+    let texels = match bytes_per_sample {
+        1 => {
+            let lut: Vec<f32> = (0..256)
+                .map(|v| crate::io::srgb_decode(v as f32 / 255.0))
+                .collect();
+            img.into_rgb8()
+                .pixels()
+                .map(|p| {
+                    Vec3::new(
+                        lut[p.0[0] as usize],
+                        lut[p.0[1] as usize],
+                        lut[p.0[2] as usize],
+                    )
+                })
+                .collect()
+        }
+        2 => img
+            .into_rgb16()
+            .pixels()
+            .map(|p| Vec3::from_array(p.0.map(|v| crate::io::srgb_decode(v as f32 / 65535.0))))
+            .collect(),
+        _ => img
+            .into_rgb32f()
+            .pixels()
+            .map(|p| Vec3::from_array(p.0).max(Vec3::ZERO))
+            .collect(),
+    };
+    Ok((w, h, texels))
+}
+
+/// What a synthetic capture's `truth` key records besides the truth result: free-form
+/// descriptions of the environment (`{"procedural": name}` or `{"path": ...}`, and
+/// `"scale"`) and of the BRDF model and its parameters.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct TruthRecord {
+    pub environment: serde_json::Value,
+    pub brdf: serde_json::Value,
+}
+
+/// File name of frame `i` under `frames/` (and of its mask under `masks/`).
+pub fn frame_stem(i: usize) -> String {
+    format!("{i:05}")
+}
+
+/// The truth as `afm-result/1` maps: per point the material's albedos, tabulated NDF and
+/// fitted roughness (`fit_ggx_alpha`, `fit_beckmann_m`, computed once per distinct NDF),
+/// valid and confidence 1 where a point has a material; texels without a point stay
+/// invalid with confidence 0.
+pub fn truth_maps(points: &SurfacePoints, materials: &[Microfacet]) -> crate::result::MaterialMaps {
+    use rayon::prelude::*;
+    use std::collections::HashMap;
+    let mut maps = crate::result::MaterialMaps::new(points.layout);
+    let key = |n: &TabulatedNdf| -> Vec<u32> {
+        std::iter::once(n.lambda_rad.to_bits())
+            .chain(n.samples.iter().map(|d| d.to_bits()))
+            .collect()
+    };
+    let mut distinct: HashMap<Vec<u32>, usize> = HashMap::new();
+    let mut ndfs: Vec<TabulatedNdf> = Vec::new();
+    for m in materials {
+        distinct.entry(key(&m.ndf)).or_insert_with(|| {
+            ndfs.push(m.ndf);
+            ndfs.len() - 1
+        });
+    }
+    let fits: Vec<[f32; 2]> = ndfs
+        .par_iter()
+        .map(|n| [n.fit_ggx_alpha(), n.fit_beckmann_m()])
+        .collect();
+    for (p, m) in materials.iter().enumerate().take(points.len()) {
+        let t = points.map_index[p] as usize;
+        maps.diffuse_albedo[t] = m.rho_d.to_array();
+        maps.specular_albedo[t] = m.rho_s.to_array();
+        maps.ndf[t] = m.ndf.samples;
+        maps.ndf_lambda_rad[t] = m.ndf.lambda_rad;
+        maps.roughness[t] = fits[distinct[&key(&m.ndf)]];
+        maps.valid[t] = true;
+        maps.confidence[t] = 1.0;
+    }
+    maps
+}
+
+/// Writes a rendered synthetic sequence as an `afm-capture/1` folder (see
+/// `shared/spec/formats.md`):
+///
+/// * `dir/mesh.obj` (the scene's mesh, [`Mesh::write_obj`]);
+/// * `dir/frames/00000.exr` (linear RGB) and `dir/masks/00000.png` (8-bit, 255 where the
+///   pixel-centre ray hits the object) per frame, written in parallel;
+/// * `dir/truth/`: the truth as an `afm-result/1` folder ([`truth_maps`], the environment
+///   as `lighting.exr` (equirect, `4 n` wide, at least 64) and `lighting_cube.exr`
+///   (horizontal cross), zero `edges.exr`);
+/// * `dir/capture.json` last, so that a folder with one is complete: the camera, the
+///   *recorded* (drifted) poses, a `stage` record of the plan and a `truth` key
+///   `{"result": "truth/result.json", "environment": ..., "brdf": ..., "perturbations":
+///   ..., "noise_rel": ...}`.
+///
+/// The scene's mesh should be what reading `mesh.obj` back gives (write it, load it, then
+/// render), so that vertex points and atlases match what readers see. Every file is written
+/// atomically; `progress` is called once per frame written.
+pub fn write_capture(
+    dir: &std::path::Path,
+    scene: &SynthScene,
+    out: &SynthOutput,
+    truth: &TruthRecord,
+    progress: impl Fn(usize) + Sync,
+) -> crate::Result<()> {
+    use crate::capture::{Capture, ColorEncoding, Frame};
+    use crate::io::{write_exr_channels, write_exr_rgb, write_png_gray8, RgbImage};
+    use rayon::prelude::*;
+    use serde_json::json;
+
+    if out.frames.len() != out.recorded_poses.len() {
+        return Err(crate::Error::invalid(format!(
+            "{} frames but {} recorded poses",
+            out.frames.len(),
+            out.recorded_poses.len()
+        )));
+    }
+    std::fs::create_dir_all(dir).map_err(|e| crate::Error::io(dir, e))?;
+    scene.mesh.write_obj(&dir.join("mesh.obj"))?;
+
+    out.frames
+        .par_iter()
+        .enumerate()
+        .try_for_each(|(i, img)| -> crate::Result<()> {
+            let stem = frame_stem(i);
+            let rgb = RgbImage {
+                width: img.width,
+                height: img.height,
+                data: img.radiance.iter().map(|r| r.to_array()).collect(),
+            };
+            write_exr_rgb(&dir.join("frames").join(format!("{stem}.exr")), &rgb)?;
+            let mask: Vec<u8> = img.mask.iter().map(|&m| if m { 255 } else { 0 }).collect();
+            write_png_gray8(
+                &dir.join("masks").join(format!("{stem}.png")),
+                img.width,
+                img.height,
+                &mask,
+            )?;
+            progress(i);
+            Ok(())
+        })?;
+
+    // The truth result.
+    let tdir = dir.join("truth");
+    let maps = truth_maps(&out.points, &out.point_materials);
+    let env = &scene.environment;
+    let (ew, eh, eq) = env.to_equirect((4 * env.n).max(64));
+    let eq_img = |data: &[Vec3], w: usize, h: usize| RgbImage {
+        width: w as u32,
+        height: h as u32,
+        data: data.iter().map(|v| v.to_array()).collect(),
+    };
+    let mut file = crate::result::ResultFile::new(
+        "../capture.json",
+        out.points.layout,
+        crate::brdf::FRESNEL_IOR,
+    );
+    write_exr_rgb(&tdir.join(&file.lighting), &eq_img(&eq, ew, eh))?;
+    let (cw, ch, cross) = env.to_horizontal_cross();
+    write_exr_rgb(&tdir.join(&file.lighting_cube), &eq_img(&cross, cw, ch))?;
+    let zeros = vec![0.0f32; ew * eh];
+    write_exr_channels(
+        &tdir.join(&file.edges),
+        ew as u32,
+        eh as u32,
+        &[("Y", &zeros)],
+    )?;
+    file.scale_note = "ground truth of a synthetic capture: absolute albedos and lighting".into();
+    file.stats = json!({ "backend": "truth", "kind": "synthetic ground truth" });
+    crate::result::write_result(&tdir, &file, &maps)?;
+
+    let plan = match scene.plan {
+        RotationPlan::Axes(n) => json!({ "kind": "axes", "axes": n }),
+        RotationPlan::Vertical => json!({ "kind": "vertical" }),
+    };
+    let p = scene.perturb;
+    let capture = Capture {
+        dir: dir.to_path_buf(),
+        camera: scene.camera,
+        mesh: "mesh.obj".into(),
+        color: ColorEncoding::Linear,
+        exposure: 1.0,
+        frames: out
+            .recorded_poses
+            .iter()
+            .enumerate()
+            .map(|(i, pose)| Frame {
+                file_path: format!("frames/{}.exr", frame_stem(i)),
+                object_to_world: *pose,
+                time_s: None,
+                mask_path: Some(format!("masks/{}.png", frame_stem(i))),
+            })
+            .collect(),
+        stage: Some(json!({
+            "kind": "synthetic",
+            "plan": plan,
+            "frames": out.frames.len(),
+            "centre_world": scene.centre_world.to_array(),
+        })),
+        truth: Some(json!({
+            "result": "truth/result.json",
+            "environment": truth.environment,
+            "brdf": truth.brdf,
+            "perturbations": {
+                "normal_low_deg": p.normal_low_deg,
+                "normal_high_deg": p.normal_high_deg,
+                "drift_deg": p.drift_deg,
+            },
+            "noise_rel": scene.noise_rel,
+            "samples_per_axis": scene.samples_per_axis,
+            "seed": scene.seed,
+        })),
+    };
+    capture.save(dir)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -451,6 +686,52 @@ mod tests {
         assert!(
             mean.abs() < 0.03 && (var - 1.0).abs() < 0.05,
             "{mean} {var}"
+        );
+    }
+}
+
+#[cfg(test)]
+mod write_tests {
+    use super::*;
+
+    #[test]
+    fn obj_round_trip_keeps_every_triangle_and_attribute() {
+        let dir = tempfile::tempdir().unwrap();
+        for (name, mesh) in [
+            ("cyl.obj", Mesh::cylinder(0.6, 1.4, 12, 3, true)),
+            ("sphere.obj", Mesh::uv_sphere(1.0, 6, 12)),
+        ] {
+            let path = dir.path().join(name);
+            mesh.write_obj(&path).unwrap();
+            let back = Mesh::load(&path).unwrap();
+            assert_eq!(back.indices.len(), mesh.indices.len());
+            let (uv_a, uv_b) = (mesh.uvs.as_ref().unwrap(), back.uvs.as_ref().unwrap());
+            for (ta, tb) in mesh.indices.iter().zip(&back.indices) {
+                for (a, b) in ta.iter().zip(tb) {
+                    let (a, b) = (*a as usize, *b as usize);
+                    assert_eq!(mesh.positions[a], back.positions[b]);
+                    assert_eq!(uv_a[a], uv_b[b]);
+                    assert!((mesh.normals[a] - back.normals[b]).length() < 1e-6);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn truth_maps_hold_each_point_material() {
+        let mesh = Mesh::uv_sphere(1.0, 8, 16);
+        let points = SurfacePoints::uv_atlas(&mesh, 16, 8).unwrap();
+        let m = MaterialParams::demo_four()[1].brdf();
+        let maps = truth_maps(&points, &vec![m; points.len()]);
+        let t = points.map_index[3] as usize;
+        assert!(maps.valid[t] && maps.confidence[t] == 1.0);
+        assert_eq!(maps.specular_albedo[t], m.rho_s.to_array());
+        assert_eq!(maps.ndf[t], m.ndf.samples);
+        // Beckmann m = 0.25 comes back from the moment fit.
+        assert!(
+            (maps.roughness[t][1] - 0.25).abs() < 0.03,
+            "{:?}",
+            maps.roughness[t]
         );
     }
 }

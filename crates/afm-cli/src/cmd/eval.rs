@@ -1,0 +1,256 @@
+//! `afm eval`: scores a result against a truth result (scale-invariant errors of relit
+//! images under environments the capture did not use, of the albedos and of the NDFs;
+//! see `afm_core::eval`).
+
+use std::path::{Path, PathBuf};
+
+use afm_core::envmap::Procedural;
+use afm_core::eval::{albedo_error, image_error, ndf_error, novel_poses, Albedo, AlignedError};
+use afm_core::integral::Lighting;
+use anyhow::{bail, Context};
+use glam::Vec3;
+use serde_json::{json, Value};
+
+use super::relight::open_result;
+use super::synth::{frame_camera, CameraKind};
+use super::{backend, load_env, progress, Stages};
+
+/// Arguments of `afm eval`.
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    /// Result folder (or its result.json) to score.
+    pub result: PathBuf,
+    /// The truth result folder (a synthetic capture's `truth/`).
+    #[arg(long)]
+    pub truth: PathBuf,
+    /// Environments to relight under (repeatable; files or procedural names). Default: those
+    /// of studio, sky, room, step:4 that the capture did not use.
+    #[arg(long = "env")]
+    pub envs: Vec<String>,
+    /// Multiplies every environment's radiance.
+    #[arg(long, default_value_t = 1.0)]
+    pub env_scale: f32,
+    /// Number of novel views (random rotations away from the capture's poses).
+    #[arg(long, default_value_t = 8)]
+    pub views: usize,
+    /// Seed of the novel views.
+    #[arg(long, default_value_t = 7)]
+    pub seed: u64,
+    /// Write the report as JSON here (atomically).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Mesh for both, instead of the ones of their captures.
+    #[arg(long)]
+    pub mesh: Option<PathBuf>,
+    /// Cube-map texels per edge (a power of two).
+    #[arg(long, default_value_t = 128)]
+    pub env_n: usize,
+    /// Samples per pixel axis (odd).
+    #[arg(long, default_value_t = 1)]
+    pub spp: u32,
+    /// Trace backend: auto, cpu or gpu.
+    #[arg(long, default_value = "auto")]
+    pub backend: String,
+}
+
+/// The default relighting environments.
+pub const DEFAULT_ENVS: [&str; 4] = ["studio", "sky", "room", "step:4"];
+
+/// The procedural environment a capture's `truth.environment` names, if any.
+fn capture_procedural(truth: Option<&Value>) -> Option<Procedural> {
+    let name = truth?.get("environment")?.get("procedural")?.as_str()?;
+    Procedural::parse(name)
+}
+
+fn aligned_json(e: &Option<AlignedError>) -> Value {
+    match e {
+        Some(e) => json!({ "error": e.error, "scale": e.scale, "count": e.count }),
+        None => Value::Null,
+    }
+}
+
+fn fmt_err(e: Option<f64>) -> String {
+    e.map(|v| format!("{v:.5}")).unwrap_or_else(|| "n/a".into())
+}
+
+/// Runs `afm eval`.
+pub fn run(a: EvalArgs) -> anyhow::Result<()> {
+    let trace = backend(&a.backend)?;
+    if a.spp == 0 || a.spp.is_multiple_of(2) {
+        bail!("--spp {} must be odd", a.spp);
+    }
+    if a.views == 0 {
+        bail!("--views must be at least 1");
+    }
+    let mut stages = Stages::default();
+    stages.start("load");
+    let truth = open_result(&a.truth).context("cannot read the truth")?;
+    let result = open_result(&a.result).context("cannot read the result to score")?;
+    let truth_model = truth.relightable(a.mesh.as_deref())?;
+    // The result shares the truth's mesh unless its own capture says otherwise.
+    let result_model = match (&a.mesh, &result.capture) {
+        (Some(m), _) => result.relightable(Some(m.as_path()))?,
+        (None, Some(_)) => result.relightable(None)?,
+        (None, None) => {
+            let mesh = truth_model.mesh.clone();
+            afm_core::relight::Relightable::from_maps(mesh, &result.maps)
+                .context("the result's maps do not fit the truth's mesh")?
+        }
+    };
+    let capture = truth.capture.as_ref().or(result.capture.as_ref());
+    let mut notes: Vec<String> = Vec::new();
+    let camera = match capture {
+        Some(c) => c.camera,
+        None => {
+            notes.push(
+                "no capture could be read: framed a 128x128 pinhole camera on the mesh".into(),
+            );
+            frame_camera(
+                CameraKind::Pinhole,
+                truth_model.mesh.bounding_sphere().1,
+                128,
+                128,
+            )
+        }
+    };
+    let (centre, avoid) = match capture {
+        Some(c) => (
+            c.frames[0].object_to_world.w_axis.truncate(),
+            c.frames.iter().map(|f| f.object_to_world).collect(),
+        ),
+        None => (Vec3::ZERO, Vec::new()),
+    };
+    let poses = novel_poses(a.views, a.seed, centre, &avoid, 5f32.to_radians());
+
+    let envs: Vec<String> = if a.envs.is_empty() {
+        let used = capture_procedural(truth.capture.as_ref().and_then(|c| c.truth.as_ref()));
+        DEFAULT_ENVS
+            .iter()
+            .filter(|n| Procedural::parse(n) != used)
+            .map(|s| s.to_string())
+            .collect()
+    } else {
+        a.envs.clone()
+    };
+
+    stages.start("relight");
+    let bar = progress(envs.len() * poses.len() * 2, "relight");
+    let mut rows = Vec::new();
+    for name in &envs {
+        let (spec, cube) = load_env(name, a.env_n, a.env_scale)?;
+        let lighting = Lighting::new(cube);
+        let mut t_imgs = Vec::new();
+        let mut r_imgs = Vec::new();
+        for pose in &poses {
+            t_imgs.push(truth_model.render(&lighting, trace.as_ref(), &camera, *pose, a.spp)?);
+            bar.inc(1);
+            r_imgs.push(result_model.render(&lighting, trace.as_ref(), &camera, *pose, a.spp)?);
+            bar.inc(1);
+        }
+        let e = image_error(&t_imgs, &r_imgs)?;
+        rows.push((spec.label(), e));
+    }
+    bar.finish_and_clear();
+
+    stages.start("maps");
+    let map_err =
+        |what: &str, r: afm_core::Result<Option<AlignedError>>, notes: &mut Vec<String>| match r {
+            Ok(e) => e,
+            Err(e) => {
+                notes.push(format!("{what}: {e}"));
+                None
+            }
+        };
+    let diffuse = map_err(
+        "diffuse albedo",
+        albedo_error(&truth.maps, &result.maps, Albedo::Diffuse),
+        &mut notes,
+    );
+    let specular = map_err(
+        "specular albedo",
+        albedo_error(&truth.maps, &result.maps, Albedo::Specular),
+        &mut notes,
+    );
+    let ndf = match ndf_error(&truth.maps, &result.maps) {
+        Ok(e) => e,
+        Err(e) => {
+            notes.push(format!("ndf: {e}"));
+            None
+        }
+    };
+
+    let relit: Vec<f64> = rows
+        .iter()
+        .filter_map(|(_, e)| e.map(|e| e.error))
+        .collect();
+    let relit_mean = (!relit.is_empty()).then(|| relit.iter().sum::<f64>() / relit.len() as f64);
+
+    println!("{:<28} {:>12} {:>10}", "relit under", "rel. RMSE", "pixels");
+    for (name, e) in &rows {
+        println!(
+            "{:<28} {:>12} {:>10}",
+            name,
+            fmt_err(e.map(|e| e.error)),
+            e.map(|e| e.count).unwrap_or(0)
+        );
+    }
+    println!("{:<28} {:>12}", "mean", fmt_err(relit_mean));
+    println!(
+        "{:<28} {:>12} {:>10}",
+        "diffuse albedo",
+        fmt_err(diffuse.map(|e| e.error)),
+        diffuse.map(|e| e.count).unwrap_or(0)
+    );
+    println!(
+        "{:<28} {:>12} {:>10}",
+        "specular albedo",
+        fmt_err(specular.map(|e| e.error)),
+        specular.map(|e| e.count).unwrap_or(0)
+    );
+    println!("{:<28} {:>12}", "NDF (mean rel. L2)", fmt_err(ndf));
+    for n in &notes {
+        println!("note: {n}");
+    }
+
+    let report = json!({
+        "format": "afm-eval/1",
+        "result": result.dir.display().to_string(),
+        "truth": truth.dir.display().to_string(),
+        "views": poses.len(),
+        "seed": a.seed,
+        "env_n": a.env_n,
+        "env_scale": a.env_scale,
+        "samples_per_axis": a.spp,
+        "backend": trace.name(),
+        "relight": rows
+            .iter()
+            .map(|(name, e)| {
+                json!({
+                    "env": name,
+                    "error": e.map(|e| e.error),
+                    "scale": e.map(|e| e.scale),
+                    "pixels": e.map(|e| e.count),
+                })
+            })
+            .collect::<Vec<_>>(),
+        "relight_mean": relit_mean,
+        "diffuse_albedo": aligned_json(&diffuse),
+        "specular_albedo": aligned_json(&specular),
+        "ndf": ndf,
+        "notes": notes,
+        "seconds": stages.to_json(),
+    });
+    if let Some(out) = &a.out {
+        write_report(out, &report)?;
+        println!("wrote {}", out.display());
+    }
+    println!("seconds: {}", stages.summary());
+    Ok(())
+}
+
+fn write_report(path: &Path, report: &Value) -> anyhow::Result<()> {
+    let mut text = serde_json::to_string_pretty(report)?;
+    text.push('\n');
+    afm_core::io::atomic_write(path, text.as_bytes())?;
+    Ok(())
+}

@@ -1,0 +1,274 @@
+//! Scoring a result against the truth of a synthetic capture (`afm eval`).
+//!
+//! Every error is *scale invariant per colour channel*, because albedos and lighting share
+//! one unrecoverable global factor (the result's `scale_note`): for channel `c` the result
+//! is first multiplied by the least-squares scale `s_c = sum(t r) / sum(r r)`, and the
+//! error is the relative RMSE `sqrt(sum_c sum |t - s_c r|^2 / sum_c sum |t|^2)`.
+//!
+//! * relit images ([`image_error`]): over the pixels where either image's pixel-centre ray
+//!   hits the object, over all views of one environment together;
+//! * albedos ([`albedo_error`]): over the points valid in both results;
+//! * NDFs ([`ndf_error`]): the mean over points valid in both (and specular in the truth)
+//!   of the relative L2 difference of the normalised NDFs sampled on a common `theta_h` grid.
+
+use glam::{Mat4, Quat, Vec3};
+use serde::Serialize;
+
+use crate::relight::point_ndf;
+use crate::render::RenderedImage;
+use crate::result::MaterialMaps;
+use crate::synth::Rng;
+use crate::{Error, Result};
+
+/// A scale-aligned relative error.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct AlignedError {
+    /// `sqrt(sum |t - s r|^2 / sum |t|^2)`.
+    pub error: f64,
+    /// The per-channel scales `s_c` applied to the result.
+    pub scale: [f64; 3],
+    /// Number of samples (pixels or points) compared.
+    pub count: usize,
+}
+
+/// Scale-aligned relative RMSE of `result` against `truth` (pairs of RGB samples); `None`
+/// when there is nothing to compare or the truth is zero everywhere (no relative error).
+/// A channel where the result is zero everywhere gets scale 0.
+pub fn aligned_error(pairs: impl Iterator<Item = (Vec3, Vec3)> + Clone) -> Option<AlignedError> {
+    let mut tr = [0.0f64; 3];
+    let mut rr = [0.0f64; 3];
+    let mut tt = [0.0f64; 3];
+    let mut count = 0;
+    for (t, r) in pairs.clone() {
+        for c in 0..3 {
+            let (t, r) = (t[c] as f64, r[c] as f64);
+            tr[c] += t * r;
+            rr[c] += r * r;
+            tt[c] += t * t;
+        }
+        count += 1;
+    }
+    let total: f64 = tt.iter().sum();
+    if count == 0 || total <= 0.0 {
+        return None;
+    }
+    let scale: [f64; 3] = std::array::from_fn(|c| if rr[c] > 0.0 { tr[c] / rr[c] } else { 0.0 });
+    let mut diff = 0.0f64;
+    for (t, r) in pairs {
+        for c in 0..3 {
+            diff += (t[c] as f64 - scale[c] * r[c] as f64).powi(2);
+        }
+    }
+    Some(AlignedError {
+        error: (diff / total).sqrt(),
+        scale,
+        count,
+    })
+}
+
+/// Scale-aligned error of relit `result` images against `truth` images (same views, same
+/// sizes) over object pixels (either mask set), all views together.
+pub fn image_error(
+    truth: &[RenderedImage],
+    result: &[RenderedImage],
+) -> Result<Option<AlignedError>> {
+    if truth.len() != result.len() {
+        return Err(Error::invalid(format!(
+            "{} truth images but {} result images",
+            truth.len(),
+            result.len()
+        )));
+    }
+    for (k, (t, r)) in truth.iter().zip(result).enumerate() {
+        if (t.width, t.height) != (r.width, r.height) {
+            return Err(Error::invalid(format!(
+                "view {k}: truth image is {}x{} but result image is {}x{}",
+                t.width, t.height, r.width, r.height
+            )));
+        }
+    }
+    let pairs = truth.iter().zip(result).flat_map(|(t, r)| {
+        (0..t.radiance.len())
+            .filter(move |&p| t.mask[p] || r.mask[p])
+            .map(move |p| (t.radiance[p], r.radiance[p]))
+    });
+    Ok(aligned_error(pairs))
+}
+
+/// Which albedo map to score.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Albedo {
+    Diffuse,
+    Specular,
+}
+
+fn check_layouts(truth: &MaterialMaps, result: &MaterialMaps) -> Result<()> {
+    if truth.layout != result.layout {
+        return Err(Error::invalid(format!(
+            "the result's points {:?} differ from the truth's {:?}; per-point errors need the same layout",
+            result.layout, truth.layout
+        )));
+    }
+    Ok(())
+}
+
+/// Scale-aligned error of one albedo map over the points valid in both.
+pub fn albedo_error(
+    truth: &MaterialMaps,
+    result: &MaterialMaps,
+    which: Albedo,
+) -> Result<Option<AlignedError>> {
+    check_layouts(truth, result)?;
+    let pick = |m: &MaterialMaps, t: usize| {
+        Vec3::from_array(match which {
+            Albedo::Diffuse => m.diffuse_albedo[t],
+            Albedo::Specular => m.specular_albedo[t],
+        })
+    };
+    let pairs = (0..truth.len())
+        .filter(|&t| truth.valid[t] && result.valid[t])
+        .map(|t| (pick(truth, t), pick(result, t)));
+    Ok(aligned_error(pairs))
+}
+
+/// Points of the common `theta_h` grid of [`ndf_error`].
+pub const NDF_GRID: usize = 64;
+
+/// Mean relative L2 error of the normalised NDFs over the points valid in both whose truth
+/// has a specular lobe (`rho_s` not zero; elsewhere the NDF means nothing): each pair is
+/// sampled at `NDF_GRID` angles over `[0, max(lambda_t, lambda_r)]` and scored
+/// `sqrt(sum (D_t - D_r)^2 / sum D_t^2)`. A result point whose NDF is unusable scores 1.
+/// `None` when no point qualifies.
+pub fn ndf_error(truth: &MaterialMaps, result: &MaterialMaps) -> Result<Option<f64>> {
+    check_layouts(truth, result)?;
+    let mut sum = 0.0f64;
+    let mut count = 0usize;
+    for t in 0..truth.len() {
+        if !(truth.valid[t] && result.valid[t]) || truth.specular_albedo[t] == [0.0; 3] {
+            continue;
+        }
+        let Some(dt) = point_ndf(truth, t) else {
+            continue;
+        };
+        let err = match point_ndf(result, t) {
+            None => 1.0,
+            Some(dr) => {
+                let lim = dt.lambda_rad.max(dr.lambda_rad);
+                let (mut num, mut den) = (0.0f64, 0.0f64);
+                for k in 0..NDF_GRID {
+                    let theta = lim * k as f32 / (NDF_GRID - 1) as f32;
+                    let (a, b) = (dt.eval(theta) as f64, dr.eval(theta) as f64);
+                    num += (a - b).powi(2);
+                    den += a * a;
+                }
+                if den > 0.0 {
+                    (num / den).sqrt()
+                } else {
+                    continue;
+                }
+            }
+        };
+        sum += err;
+        count += 1;
+    }
+    Ok((count > 0).then(|| sum / count as f64))
+}
+
+/// `n` object poses for evaluation: uniformly random rotations (from `seed`) about
+/// `centre_world`, each at least `min_angle_rad` away from every pose in `avoid`
+/// (the capture's), so the views test what the capture did not show directly.
+pub fn novel_poses(
+    n: usize,
+    seed: u64,
+    centre_world: Vec3,
+    avoid: &[Mat4],
+    min_angle_rad: f32,
+) -> Vec<Mat4> {
+    let avoid: Vec<Quat> = avoid
+        .iter()
+        .map(|m| Quat::from_mat3(&glam::Mat3::from_mat4(*m)).normalize())
+        .collect();
+    let mut rng = Rng::new(seed);
+    let mut out = Vec::with_capacity(n);
+    let mut tries = 0;
+    while out.len() < n {
+        // Shoemake's uniform random rotation.
+        let (u1, u2, u3) = (rng.uniform(), rng.uniform(), rng.uniform());
+        let (a, b) = ((1.0 - u1).sqrt(), u1.sqrt());
+        let tau = std::f32::consts::TAU;
+        let q = Quat::from_xyzw(
+            a * (tau * u2).sin(),
+            a * (tau * u2).cos(),
+            b * (tau * u3).sin(),
+            b * (tau * u3).cos(),
+        )
+        .normalize();
+        tries += 1;
+        // Give up on the distance after many tries rather than loop forever on a dense plan.
+        if tries < 1000 && avoid.iter().any(|p| p.angle_between(q) < min_angle_rad) {
+            continue;
+        }
+        out.push(Mat4::from_translation(centre_world) * Mat4::from_quat(q));
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::points::PointLayout;
+
+    #[test]
+    fn aligned_error_is_scale_invariant_per_channel() {
+        let t: Vec<Vec3> = (0..50)
+            .map(|i| Vec3::new(i as f32, 1.0 + i as f32 * 0.5, 2.0))
+            .collect();
+        let r: Vec<Vec3> = t.iter().map(|v| *v * Vec3::new(2.0, 0.5, 3.0)).collect();
+        let e = aligned_error(t.iter().copied().zip(r.iter().copied())).unwrap();
+        assert!(e.error < 1e-6, "{e:?}");
+        assert!((e.scale[0] - 0.5).abs() < 1e-6);
+        // Halving half of the samples is not a scale and shows.
+        let r2: Vec<Vec3> = t
+            .iter()
+            .enumerate()
+            .map(|(i, v)| if i % 2 == 0 { *v * 0.5 } else { *v })
+            .collect();
+        let e2 = aligned_error(t.iter().copied().zip(r2.iter().copied())).unwrap();
+        assert!(e2.error > 0.1, "{e2:?}");
+        assert!(aligned_error(std::iter::empty()).is_none());
+    }
+
+    #[test]
+    fn ndf_error_is_zero_for_equal_and_positive_for_different_lobes() {
+        let layout = PointLayout::Vertices { count: 2 };
+        let mut a = MaterialMaps::new(layout);
+        for t in 0..2 {
+            let ndf = crate::ndf::TabulatedNdf::ggx(0.1 + 0.2 * t as f32);
+            a.valid[t] = true;
+            a.specular_albedo[t] = [1.0; 3];
+            a.ndf[t] = ndf.samples;
+            a.ndf_lambda_rad[t] = ndf.lambda_rad;
+        }
+        assert!(ndf_error(&a, &a).unwrap().unwrap() < 1e-9);
+        let mut b = a.clone();
+        let other = crate::ndf::TabulatedNdf::beckmann(0.4);
+        b.ndf[0] = other.samples;
+        b.ndf_lambda_rad[0] = other.lambda_rad;
+        assert!(ndf_error(&a, &b).unwrap().unwrap() > 0.1);
+    }
+
+    #[test]
+    fn novel_poses_avoid_the_given_ones() {
+        let avoid: Vec<Mat4> = (0..36)
+            .map(|k| Mat4::from_rotation_y(k as f32 * 0.1745))
+            .collect();
+        let poses = novel_poses(8, 3, Vec3::ZERO, &avoid, 0.2);
+        assert_eq!(poses.len(), 8);
+        for p in &poses {
+            let q = Quat::from_mat4(p);
+            for a in &avoid {
+                assert!(Quat::from_mat4(a).angle_between(q) >= 0.2);
+            }
+        }
+    }
+}
