@@ -50,7 +50,14 @@ fn capture() -> &'static Path {
     DIR.get_or_init(|| {
         let cap = Path::new(env!("CARGO_TARGET_TMPDIR")).join("cli-capture");
         let mut args = vec![
-            "synth", "--out", s(&cap), "--force", "--material", "patchwork", "--cells", "2",
+            "synth",
+            "--out",
+            s(&cap),
+            "--force",
+            "--material",
+            "patchwork",
+            "--cells",
+            "2",
         ];
         args.extend_from_slice(TINY);
         let stdout = ok(&args);
