@@ -499,7 +499,7 @@ impl CubeMap {
 
     /// Reads a horizontal cross written by [`CubeMap::to_horizontal_cross`].
     pub fn from_horizontal_cross(w: usize, h: usize, img: &[Vec3]) -> Option<CubeMap> {
-        if w % 4 != 0 || h % 3 != 0 || w / 4 != h / 3 || img.len() != w * h {
+        if !w.is_multiple_of(4) || !h.is_multiple_of(3) || w / 4 != h / 3 || img.len() != w * h {
             return None;
         }
         let n = w / 4;

@@ -9,7 +9,9 @@
 //! `afm-gpu` implements the same trait with WGSL compute shaders; the shared test suite
 //! (`tests/` and `afm-gpu`'s tests) holds every backend to the brute-force reference.
 
-use crate::brdf::{fresnel_dielectric, specular_geometry, Microfacet, FRESNEL_IOR};
+use crate::brdf::{fresnel_dielectric, Microfacet, FRESNEL_IOR};
+#[cfg(doc)]
+use crate::brdf::specular_geometry;
 use crate::cubemap::{CubeGeometry, CubeMap};
 use glam::Vec3;
 use rayon::prelude::*;

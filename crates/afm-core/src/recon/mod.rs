@@ -531,7 +531,7 @@ impl<'a> Solver<'a> {
                     continue;
                 }
                 k += 1;
-                if (k + m) % stride != 0 {
+                if !(k + m).is_multiple_of(stride) {
                     continue;
                 }
                 let n = tr.normal_world(p, f);
