@@ -9,7 +9,7 @@ use clap::{Parser, Subcommand};
 
 mod cmd;
 
-/// Appearance-from-Motion (Dong et al. 2014): synthetic captures, relighting, scoring.
+/// Appearance-from-Motion (Dong et al. 2014): reconstruction, synthetic captures, relighting, scoring.
 #[derive(Parser, Debug)]
 #[command(name = "afm", version, about, long_about = None)]
 struct Cli {
@@ -29,17 +29,125 @@ enum Command {
     Info(cmd::info::InfoArgs),
     /// Measure the trace integral's throughput on each backend.
     Bench(cmd::bench::BenchArgs),
+    /// Recover diffuse/specular albedo, NDF and lighting from a capture (the paper's §4).
+    Reconstruct(cmd::reconstruct::ReconstructArgs),
+    /// The embedded default job: synthesise a patchwork sphere, reconstruct it, score it.
+    Demo(DemoArgs),
 }
 
-fn main() -> ExitCode {
-    let cli = Cli::parse();
-    let outcome = match cli.command {
+/// Arguments of `afm demo`.
+#[derive(clap::Args, Debug)]
+struct DemoArgs {
+    /// Output folder (capture/, result/ and report.json inside).
+    #[arg(long, default_value = "afm-demo")]
+    out: std::path::PathBuf,
+    /// Surface points per atlas axis.
+    #[arg(long, default_value_t = 32)]
+    points: u32,
+    /// Frames of the capture.
+    #[arg(long, default_value_t = 120)]
+    frames: u32,
+}
+
+/// `afm demo`: four materials on a sphere under the procedural studio (sharp-edged soft
+/// boxes), two rotation axes; reconstruct; relight under the other procedural
+/// environments at novel poses and print the error table. Nothing is read from disk.
+fn demo(a: DemoArgs) -> anyhow::Result<()> {
+    let cap = a.out.join("capture");
+    let res = a.out.join("result");
+    let s = |p: &std::path::Path| p.to_string_lossy().into_owned();
+    let pts = format!("{0}x{0}", a.points);
+    let img = (2 * a.points).to_string();
+    let frames = a.frames.to_string();
+    let steps: Vec<Vec<String>> = vec![
+        vec![
+            "afm",
+            "synth",
+            "--out",
+            &s(&cap),
+            "--force",
+            "--shape",
+            "sphere",
+            "--material",
+            "patchwork",
+            "--env",
+            "studio",
+            "--env-n",
+            "64",
+            "--axes",
+            "2",
+            "--frames",
+            &frames,
+            "--camera",
+            "ortho",
+            "--width",
+            &img,
+            "--height",
+            &img,
+            "--points",
+            &pts,
+        ]
+        .into_iter()
+        .map(String::from)
+        .collect(),
+        vec![
+            "afm",
+            "reconstruct",
+            &s(&cap),
+            "--out",
+            &s(&res),
+            "--points",
+            &pts,
+            "--iterations",
+            "3",
+        ]
+        .into_iter()
+        .map(String::from)
+        .collect(),
+        vec![
+            "afm",
+            "eval",
+            &s(&res),
+            "--truth",
+            &s(&cap.join("truth")),
+            "--env-n",
+            "64",
+            "--out",
+            &s(&a.out.join("report.json")),
+        ]
+        .into_iter()
+        .map(String::from)
+        .collect(),
+    ];
+    let t0 = std::time::Instant::now();
+    for argv in steps {
+        eprintln!("$ {}", argv.join(" "));
+        let cli = Cli::try_parse_from(&argv)?;
+        dispatch(cli.command)?;
+    }
+    eprintln!(
+        "demo finished in {:.1} s; outputs in {}",
+        t0.elapsed().as_secs_f64(),
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn dispatch(c: Command) -> anyhow::Result<()> {
+    match c {
         Command::Synth(a) => cmd::synth::run(a),
         Command::Relight(a) => cmd::relight::run(a),
         Command::Eval(a) => cmd::eval::run(a),
         Command::Info(a) => cmd::info::run(a),
         Command::Bench(a) => cmd::bench::run(a),
-    };
+        Command::Reconstruct(a) => cmd::reconstruct::run(a),
+        Command::Demo(a) => demo(a),
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let outcome = dispatch(cli.command);
     match outcome {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -344,8 +344,8 @@ fn bad_synth_arguments_are_refused_with_a_reason() {
     assert!(err.contains("/no/such/env.exr"), "{err}");
     let err = fails(&["synth", "--out", s(&out), "--env-n", "100"]);
     assert!(err.contains("power of two"), "{err}");
-    let err = fails(&["synth", "--out", s(&out), "--backend", "gpu"]);
-    assert!(err.contains("GPU backend not built yet"), "{err}");
+    let err = fails(&["synth", "--out", s(&out), "--backend", "tpu"]);
+    assert!(err.contains("tpu"), "{err}");
 }
 
 #[test]

@@ -9,9 +9,9 @@
 //! `afm-gpu` implements the same trait with WGSL compute shaders; the shared test suite
 //! (`tests/` and `afm-gpu`'s tests) holds every backend to the brute-force reference.
 
-use crate::brdf::{fresnel_dielectric, Microfacet, FRESNEL_IOR};
 #[cfg(doc)]
 use crate::brdf::specular_geometry;
+use crate::brdf::{fresnel_dielectric, Microfacet, FRESNEL_IOR};
 use crate::cubemap::{CubeGeometry, CubeMap};
 use glam::Vec3;
 use rayon::prelude::*;
@@ -268,7 +268,8 @@ impl Prefiltered {
 pub fn fast_acos(x: f32) -> f32 {
     let x = x.clamp(-1.0, 1.0);
     let a = x.abs();
-    let r = (1.0 - a).sqrt() * (1.570_728_8 + a * (-0.212_114_4 + a * (0.074_261 - 0.018_729_3 * a)));
+    let r =
+        (1.0 - a).sqrt() * (1.570_728_8 + a * (-0.212_114_4 + a * (0.074_261 - 0.018_729_3 * a)));
     if x >= 0.0 {
         r
     } else {

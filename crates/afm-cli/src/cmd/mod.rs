@@ -4,6 +4,7 @@
 pub mod bench;
 pub mod eval;
 pub mod info;
+pub mod reconstruct;
 pub mod relight;
 pub mod synth;
 
@@ -14,14 +15,20 @@ use anyhow::{bail, Context};
 use glam::Vec3;
 use indicatif::{ProgressBar, ProgressStyle};
 
-/// The trace backend for `--backend auto|cpu|gpu`: `cpu` (and for now `auto`) is
-/// `afm_core::integral::Prefiltered`; the GPU backend is not wired in yet.
+/// The trace backend for `--backend auto|cpu|gpu` (see `afm_gpu::select_backend`: `auto`
+/// picks by the adapter and by a timing of both; on a software rasteriser such as
+/// lavapipe it keeps the CPU).
 pub fn backend(choice: &str) -> anyhow::Result<Box<dyn TraceBackend>> {
-    match choice {
-        "cpu" | "auto" => Ok(Box::new(Prefiltered)),
-        "gpu" => bail!("GPU backend not built yet (use --backend cpu)"),
-        other => bail!("unknown backend {other:?}, expected auto, cpu or gpu"),
+    let c: afm_gpu::BackendChoice = choice
+        .parse()
+        .map_err(|e| anyhow::anyhow!("--backend: {e}"))?;
+    if matches!(c, afm_gpu::BackendChoice::Cpu) {
+        return Ok(Box::new(Prefiltered));
     }
+    let (b, why) =
+        afm_gpu::select_backend(c).map_err(|e| anyhow::anyhow!("--backend {choice}: {e}"))?;
+    eprintln!("trace backend: {} ({why})", b.name());
+    Ok(b)
 }
 
 /// A progress bar on stderr for `len` steps (hidden when stderr is not a terminal).
@@ -48,6 +55,14 @@ impl Stages {
     pub fn start(&mut self, name: &str) {
         self.finish();
         self.current = Some((name.to_string(), Instant::now()));
+    }
+
+    /// Seconds since the running stage started (0 if none).
+    pub fn elapsed_current(&self) -> f64 {
+        self.current
+            .as_ref()
+            .map(|(_, t)| t.elapsed().as_secs_f64())
+            .unwrap_or(0.0)
     }
 
     /// Ends the running stage.

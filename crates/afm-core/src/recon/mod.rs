@@ -289,7 +289,12 @@ impl<'a> Solver<'a> {
         } else {
             ShadowTable::none()
         };
-        Microfacet::with_shadow(Vec3::from_array(p.rho_d), Vec3::from_array(p.rho_s), ndf, sh)
+        Microfacet::with_shadow(
+            Vec3::from_array(p.rho_d),
+            Vec3::from_array(p.rho_s),
+            ndf,
+            sh,
+        )
     }
 
     /// Runs the initialisation (§4.4) and the first lighting solve.
@@ -309,7 +314,10 @@ impl<'a> Solver<'a> {
                 for f in 0..nf {
                     let i = tr.index(p, f);
                     if tr.valid[i] {
-                        cur.push((init::lum(tr.radiance[i]), mirror(tr.normal_world(p, f), tr.view_world(p, f))));
+                        cur.push((
+                            init::lum(tr.radiance[i]),
+                            mirror(tr.normal_world(p, f), tr.view_world(p, f)),
+                        ));
                     } else if !cur.is_empty() {
                         runs.push(std::mem::take(&mut cur));
                     }
@@ -419,7 +427,8 @@ impl<'a> Solver<'a> {
             seconds_lighting: t1.elapsed().as_secs_f64(),
             ..Default::default()
         });
-        self.progress.message(&format!("initialisation: objective {objective:.4}"));
+        self.progress
+            .message(&format!("initialisation: objective {objective:.4}"));
         Ok(ck)
     }
 
@@ -516,7 +525,10 @@ impl<'a> Solver<'a> {
             return Ok((start.clone(), Vec::new()));
         }
         let shadow = iteration > 0;
-        let materials: Vec<Microfacet> = order.iter().map(|&p| Self::material(&ck.points[p], shadow)).collect();
+        let materials: Vec<Microfacet> = order
+            .iter()
+            .map(|&p| Self::material(&ck.points[p], shadow))
+            .collect();
         let prev = Lighting::new(start.resampled(start.n.next_power_of_two().max(1)));
         let total_obs: usize = order.iter().map(|&p| tr.count_valid(p)).sum();
         let stride = total_obs.div_ceil(self.params.lighting_rows).max(1);
@@ -584,7 +596,9 @@ impl<'a> Solver<'a> {
     pub fn objective(&self, ck: &Checkpoint) -> f64 {
         let tr = self.traces;
         let env = Lighting::new(Self::lighting_map(ck));
-        let valid: Vec<usize> = (0..ck.points.len()).filter(|&p| ck.points[p].seen).collect();
+        let valid: Vec<usize> = (0..ck.points.len())
+            .filter(|&p| ck.points[p].seen)
+            .collect();
         let stride = valid.len().div_ceil(1500).max(1);
         let sums: Vec<(f64, f64)> = valid
             .par_iter()
@@ -597,7 +611,8 @@ impl<'a> Solver<'a> {
                     if !tr.valid[i] {
                         continue;
                     }
-                    let l = Prefiltered::eval_one(&env, &m, tr.normal_world(p, f), tr.view_world(p, f));
+                    let l =
+                        Prefiltered::eval_one(&env, &m, tr.normal_world(p, f), tr.view_world(p, f));
                     r2 += (tr.radiance[i] - l).length_squared() as f64;
                     i2 += tr.radiance[i].length_squared() as f64;
                 }
@@ -619,14 +634,24 @@ impl<'a> Solver<'a> {
         let env = Self::lighting_map(ck);
         let ng = env.n.min(self.params.edge_max_n);
         let lum = edges::luminance_map(&env.resampled(ng));
-        let (enhanced, steps) = edges::enhance(&lum, self.params.blur_sr, self.params.shock_tol, self.params.shock_max_steps);
+        let (enhanced, steps) = edges::enhance(
+            &lum,
+            self.params.blur_sr,
+            self.params.shock_tol,
+            self.params.shock_max_steps,
+        );
         stats.shock_steps = steps;
         let geo = CubeGeometry::new(ng);
         let index = CubeMap::new(edges::EDGE_INDEX_N);
         let index_geo = CubeGeometry::new(edges::EDGE_INDEX_N);
         // Footprint buckets: lambda rounded to half-octaves.
         let bucket_of = |lambda: f32| -> i32 { (lambda.max(1e-3).log2() * 2.0).round() as i32 };
-        let mut buckets: Vec<i32> = ck.points.iter().filter(|p| p.seen).map(|p| bucket_of(p.lambda_rad)).collect();
+        let mut buckets: Vec<i32> = ck
+            .points
+            .iter()
+            .filter(|p| p.seen)
+            .map(|p| bucket_of(p.lambda_rad))
+            .collect();
         buckets.sort_unstable();
         buckets.dedup();
         let grads: Vec<Vec<f32>> = self
@@ -641,10 +666,15 @@ impl<'a> Solver<'a> {
         for &b in &buckets {
             let radius = 2f32.powf(b as f32 / 2.0).min(std::f32::consts::FRAC_PI_2);
             // Coherence on a level where the footprint spans a few texels at most ~16.
-            let nr = ((8.0 / radius).ceil() as usize).next_power_of_two().clamp(8, ng);
+            let nr = ((8.0 / radius).ceil() as usize)
+                .next_power_of_two()
+                .clamp(8, ng);
             let rgeo = CubeGeometry::new(nr);
             let rs: Vec<Vec<f32>> = if nr == ng {
-                grads.iter().map(|g| edges::coherence(g, &geo, radius)).collect()
+                grads
+                    .iter()
+                    .map(|g| edges::coherence(g, &geo, radius))
+                    .collect()
             } else {
                 let coarse = enhanced.resampled(nr);
                 self.delta
@@ -657,7 +687,10 @@ impl<'a> Solver<'a> {
                             n: nr,
                             data: r.iter().map(|v| Vec3::splat(*v)).collect(),
                         };
-                        geo.direction.iter().map(|d| rmap.lookup_nearest(*d).x).collect()
+                        geo.direction
+                            .iter()
+                            .map(|d| rmap.lookup_nearest(*d).x)
+                            .collect()
                     })
                     .collect()
             };
@@ -699,7 +732,10 @@ impl<'a> Solver<'a> {
                     pairs.push(ndf_fit::PairObservation {
                         normal_world: tr.normal_world(p, f),
                         view_world: tr.view_world(p, f),
-                        next_mirror_world: mirror(tr.normal_world(p, f + 1), tr.view_world(p, f + 1)),
+                        next_mirror_world: mirror(
+                            tr.normal_world(p, f + 1),
+                            tr.view_world(p, f + 1),
+                        ),
                         gradient: init::lum(tr.radiance[i1]) - init::lum(tr.radiance[i0]),
                     });
                 }
@@ -708,7 +744,15 @@ impl<'a> Solver<'a> {
                 } else {
                     ShadowTable::none()
                 };
-                ndf_fit::fit_point(&pairs, &enhanced, set, &geo, &index_geo, ps.lambda_rad, &shadow)
+                ndf_fit::fit_point(
+                    &pairs,
+                    &enhanced,
+                    set,
+                    &geo,
+                    &index_geo,
+                    ps.lambda_rad,
+                    &shadow,
+                )
             })
             .collect();
         let mut with_edges = 0;
@@ -736,7 +780,8 @@ impl<'a> Solver<'a> {
     fn albedo_stage(&self, ck: &mut Checkpoint) {
         let tr = self.traces;
         let env = Lighting::new(Self::lighting_map(ck));
-        self.progress.stage("albedo (eq. 15)", ck.points.len() as u64);
+        self.progress
+            .stage("albedo (eq. 15)", ck.points.len() as u64);
         let irls = self.params.albedo_irls;
         let shadow = ck.iteration > 0 || !ck.history.is_empty();
         let out: Vec<Option<(Vec3, Vec3)>> = ck
@@ -799,20 +844,31 @@ impl<'a> Solver<'a> {
         ck.seconds.albedo += stats.seconds_albedo;
         ck.seconds.lighting += stats.seconds_lighting;
         stats.objective = self.objective(ck);
-        let prev = ck.history.last().map(|h| h.objective).unwrap_or(f64::INFINITY);
+        let prev = ck
+            .history
+            .last()
+            .map(|h| h.objective)
+            .unwrap_or(f64::INFINITY);
         stats.relative_change = if prev.is_finite() && prev > 0.0 {
             (prev - stats.objective).abs() / prev
         } else {
             1.0
         };
-        let valid: Vec<&PointState> = ck.points.iter().filter(|p| p.seen && p.crossed_edge).collect();
+        let valid: Vec<&PointState> = ck
+            .points
+            .iter()
+            .filter(|p| p.seen && p.crossed_edge)
+            .collect();
         let lambdas: Vec<f32> = valid.iter().map(|p| p.lambda_rad).collect();
         stats.lambda_rad = [
             percentile(lambdas.clone(), 0.0),
             percentile(lambdas.clone(), 0.5),
             percentile(lambdas, 1.0),
         ];
-        let e95: Vec<f32> = valid.iter().map(|p| p.ndf().energy_angle_rad(0.95)).collect();
+        let e95: Vec<f32> = valid
+            .iter()
+            .map(|p| p.ndf().energy_angle_rad(0.95))
+            .collect();
         stats.ndf_energy_angle_rad = [
             percentile(e95.clone(), 0.1),
             percentile(e95.clone(), 0.5),

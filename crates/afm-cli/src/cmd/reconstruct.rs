@@ -1,0 +1,286 @@
+//! `afm reconstruct CAPTURE --out RESULT`: the paper's §4 on a capture folder, written as an
+//! `afm-result/1` folder; checkpoints after every iteration so `--resume` continues after
+//! an interruption.
+
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use afm_core::capture::Capture;
+use afm_core::io::{atomic_write, write_exr_rgb, RgbImage};
+use afm_core::mesh::Mesh;
+use afm_core::points::{PointLayout, SurfacePoints};
+use afm_core::recon::{Checkpoint, Params, Progress, Solver, TraceSet, CHECKPOINT_FORMAT};
+use afm_core::result::{write_result, ResultFile};
+use anyhow::{bail, Context};
+use clap::Args;
+use indicatif::ProgressBar;
+
+use super::{progress, Stages};
+
+/// Arguments of `afm reconstruct`.
+#[derive(Args, Debug, Clone)]
+pub struct ReconstructArgs {
+    /// The capture folder (or its capture.json).
+    pub capture: PathBuf,
+    /// Output result folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Surface points: `WxH` texels of the mesh's UV atlas, or `vertices`.
+    #[arg(long, default_value = "128x128")]
+    pub points: String,
+    /// Maximum iterations after the initialisation.
+    #[arg(long)]
+    pub iterations: Option<usize>,
+    /// Seed of every random choice (the result is deterministic for a seed).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Continue from the checkpoint in the output folder.
+    #[arg(long)]
+    pub resume: bool,
+    /// A JSON file of `Params` overrides (any subset of the keys in result.json "params").
+    #[arg(long)]
+    pub params: Option<PathBuf>,
+}
+
+/// indicatif behind the core's `Progress` trait.
+struct Bars {
+    bar: Mutex<Option<ProgressBar>>,
+}
+
+impl Progress for Bars {
+    fn stage(&self, name: &str, total: u64) {
+        let mut b = self.bar.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(old) = b.take() {
+            old.finish_and_clear();
+        }
+        *b = Some(progress(total as usize, name));
+    }
+    fn advance(&self, n: u64) {
+        if let Some(b) = self.bar.lock().unwrap_or_else(|e| e.into_inner()).as_ref() {
+            b.inc(n);
+        }
+    }
+    fn message(&self, msg: &str) {
+        let b = self.bar.lock().unwrap_or_else(|e| e.into_inner());
+        match b.as_ref() {
+            Some(bar) if !bar.is_hidden() => bar.println(msg),
+            _ => eprintln!("{msg}"),
+        }
+    }
+}
+
+/// Parses `--points`.
+pub fn parse_points(s: &str) -> anyhow::Result<Option<(u32, u32)>> {
+    if s == "vertices" {
+        return Ok(None);
+    }
+    let (w, h) = s
+        .split_once('x')
+        .with_context(|| format!("--points {s:?}: expected WxH (e.g. 128x128) or 'vertices'"))?;
+    let w: u32 = w
+        .parse()
+        .with_context(|| format!("--points {s:?}: bad width"))?;
+    let h: u32 = h
+        .parse()
+        .with_context(|| format!("--points {s:?}: bad height"))?;
+    if w == 0 || h == 0 || w > 4096 || h > 4096 {
+        bail!("--points {s:?}: sizes must be 1..4096");
+    }
+    Ok(Some((w, h)))
+}
+
+fn checkpoint_path(out: &Path) -> PathBuf {
+    out.join("checkpoint.json")
+}
+
+/// Runs the command.
+pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
+    let mut stages = Stages::default();
+    stages.start("preprocessing");
+    let capture = Capture::load(&a.capture)?;
+    let mesh = Mesh::load(&capture.mesh_path()).with_context(|| {
+        format!(
+            "loading the mesh named by {}",
+            capture.dir.join("capture.json").display()
+        )
+    })?;
+    let points = match parse_points(&a.points)? {
+        Some((w, h)) => SurfacePoints::uv_atlas(&mesh, w, h)?,
+        None => SurfacePoints::vertices(&mesh),
+    };
+    if points.is_empty() {
+        bail!(
+            "the mesh {} gives no surface points at --points {}",
+            capture.mesh_path().display(),
+            a.points
+        );
+    }
+    let mut params = Params {
+        seed: a.seed,
+        ..Params::default()
+    };
+    if let Some(p) = &a.params {
+        let text =
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+        let mut base = serde_json::to_value(&params)?;
+        let over: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("{}: not JSON", p.display()))?;
+        merge(&mut base, over);
+        params = serde_json::from_value(base)
+            .with_context(|| format!("{}: bad parameter values", p.display()))?;
+    }
+    if let Some(n) = a.iterations {
+        params.iterations = n;
+    }
+    let bar = progress(capture.frames.len(), "traces");
+    let traces = TraceSet::from_capture(&capture, &mesh, points, |_| bar.inc(1))?;
+    bar.finish_and_clear();
+    let observations = traces.valid.iter().filter(|v| **v).count();
+    eprintln!(
+        "{} points x {} frames, {observations} observations ({:.0} MiB of traces)",
+        traces.n_points(),
+        traces.n_frames(),
+        (traces.radiance.len() * 13) as f64 / (1 << 20) as f64
+    );
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let bars = Bars {
+        bar: Mutex::new(None),
+    };
+    let solver = Solver::new(&traces, params.clone(), &bars);
+    let sig = afm_core::recon::input_signature(&traces);
+    let cpath = checkpoint_path(&a.out);
+    let preprocessing_s = stages.elapsed_current();
+    stages.start("initialisation");
+    let mut ck: Checkpoint = if a.resume && cpath.exists() {
+        let text = std::fs::read_to_string(&cpath)
+            .with_context(|| format!("reading {}", cpath.display()))?;
+        let ck: Checkpoint = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not a checkpoint", cpath.display()))?;
+        if ck.format != CHECKPOINT_FORMAT {
+            bail!(
+                "{}: format {:?}, expected {CHECKPOINT_FORMAT:?}",
+                cpath.display(),
+                ck.format
+            );
+        }
+        if ck.input_signature != sig || ck.params != params {
+            bail!(
+                "{}: the checkpoint was made from another capture, point set or parameters; remove it or run without --resume",
+                cpath.display()
+            );
+        }
+        eprintln!("resuming after iteration {}", ck.iteration);
+        ck
+    } else {
+        let mut ck = solver.initialise()?;
+        ck.seconds.preprocessing = preprocessing_s;
+        save_checkpoint(&cpath, &ck)?;
+        ck
+    };
+    stages.start("iterations");
+    let mut edges = afm_core::cubemap::CubeMap::new(8);
+    while ck.iteration < params.iterations && !ck.converged {
+        edges = solver.iterate(&mut ck)?;
+        save_checkpoint(&cpath, &ck)?;
+    }
+    stages.start("writing");
+    let rec = solver.finish(ck, edges);
+    let layout = traces.points.layout;
+    let mut file = ResultFile::new(
+        relative_capture(&a.out, &capture.dir),
+        layout,
+        afm_core::brdf::FRESNEL_IOR,
+    );
+    file.params = serde_json::to_value(&params)?;
+    let (w, h, eq) = rec.lighting.to_equirect(512);
+    write_exr_rgb(&a.out.join(&file.lighting), &rgb(w, h, &eq))?;
+    let (cw, ch, cross) = rec.lighting.to_horizontal_cross();
+    write_exr_rgb(&a.out.join(&file.lighting_cube), &rgb(cw, ch, &cross))?;
+    let (ew, eh, e) = rec.edges.to_equirect(512);
+    write_exr_rgb(&a.out.join(&file.edges), &rgb(ew, eh, &e))?;
+    let secs = &rec.checkpoint.seconds;
+    file.stats = serde_json::json!({
+        "iterations": rec.checkpoint.history,
+        "seconds": secs,
+        "converged": rec.checkpoint.converged,
+        "backend": "cpu",
+        "points": traces.n_points(),
+        "frames": traces.n_frames(),
+        "observations": observations,
+    });
+    write_result(&a.out, &file, &rec.maps)?;
+    let valid = rec.maps.valid.iter().filter(|v| **v).count();
+    let summary = stages.summary();
+    eprintln!(
+        "reconstructed {} points ({valid} valid) from {} frames in {} iterations{}; wrote {}",
+        traces.n_points(),
+        traces.n_frames(),
+        rec.checkpoint.iteration,
+        if rec.checkpoint.converged {
+            " (converged)"
+        } else {
+            ""
+        },
+        a.out.display()
+    );
+    eprintln!(
+        "paper's breakdown: preprocessing {:.1} s, initialisation {:.1} s, NDF {:.1} s, albedo {:.1} s, lighting {:.1} s",
+        secs.preprocessing, secs.initialisation, secs.ndf, secs.albedo, secs.lighting
+    );
+    eprintln!("stages: {summary}");
+    if let PointLayout::Uv { .. } = layout {
+        if valid == 0 {
+            eprintln!("warning: no point crossed a dominant edge of the lighting; all points are marked invalid");
+        }
+    }
+    Ok(())
+}
+
+fn rgb(w: usize, h: usize, px: &[glam::Vec3]) -> RgbImage {
+    RgbImage {
+        width: w as u32,
+        height: h as u32,
+        data: px.iter().map(|v| v.to_array()).collect(),
+    }
+}
+
+fn save_checkpoint(path: &Path, ck: &Checkpoint) -> anyhow::Result<()> {
+    let text = serde_json::to_vec(ck)?;
+    atomic_write(path, &text)?;
+    Ok(())
+}
+
+/// The capture's path relative to the result folder when both are relative to the same
+/// place, else absolute.
+fn relative_capture(out: &Path, capture_dir: &Path) -> String {
+    let cap = capture_dir.join("capture.json");
+    let abs = |p: &Path| std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf());
+    let (o, c) = (abs(out), abs(&cap));
+    let oc: Vec<_> = o.components().collect();
+    let cc: Vec<_> = c.components().collect();
+    let common = oc.iter().zip(&cc).take_while(|(a, b)| a == b).count();
+    let mut rel = PathBuf::new();
+    for _ in common..oc.len() {
+        rel.push("..");
+    }
+    for part in &cc[common..] {
+        rel.push(part);
+    }
+    rel.to_string_lossy().into_owned()
+}
+
+fn merge(base: &mut serde_json::Value, over: serde_json::Value) {
+    match (base, over) {
+        (serde_json::Value::Object(b), serde_json::Value::Object(o)) => {
+            for (k, v) in o {
+                match b.get_mut(&k) {
+                    Some(slot) => merge(slot, v),
+                    None => {
+                        b.insert(k, v);
+                    }
+                }
+            }
+        }
+        (slot, v) => *slot = v,
+    }
+}

@@ -1,0 +1,149 @@
+//! End to end: synthesise a capture whose truth we know, reconstruct it, check the result.
+//! Sizes are tiny so the test runs in a debug build; the accuracy figures of the issue are
+//! measured with `afm synth` + `afm reconstruct` + `afm eval` in release builds.
+
+use afm_core::camera::Camera;
+use afm_core::cubemap::CubeMap;
+use afm_core::envmap::Procedural;
+use afm_core::integral::Prefiltered;
+use afm_core::mesh::Mesh;
+use afm_core::points::SurfacePoints;
+use afm_core::recon::{NoProgress, Params, Solver, TraceSet};
+use afm_core::synth::{MaterialLayout, MaterialParams, Perturbations, RotationPlan, SynthScene};
+use glam::Vec3;
+
+fn small_capture() -> (
+    Mesh,
+    SurfacePoints,
+    TraceSet,
+    Vec<afm_core::brdf::Microfacet>,
+) {
+    let mesh = Mesh::uv_sphere(1.0, 24, 48);
+    let camera = Camera::look_at_orthographic(Vec3::new(0.0, 0.0, 5.0), Vec3::ZERO, 40, 40, 2.3);
+    let scene = SynthScene {
+        mesh: mesh.clone(),
+        materials: MaterialLayout::Patchwork {
+            materials: MaterialParams::demo_four().to_vec(),
+            cells: 2,
+        },
+        environment: Procedural::Studio.to_cubemap(32),
+        camera,
+        plan: RotationPlan::Axes(2),
+        frames: 60,
+        centre_world: Vec3::ZERO,
+        shading_points: (16, 16),
+        samples_per_axis: 1,
+        noise_rel: 0.0,
+        perturb: Perturbations::default(),
+        seed: 3,
+    };
+    let out = scene.render(&Prefiltered, |_| {}).unwrap();
+    let points = SurfacePoints::uv_atlas(&mesh, 16, 16).unwrap();
+    let truth = scene.point_materials(&points);
+    let mut traces = TraceSet::new(points.clone(), camera, out.recorded_poses.clone());
+    traces
+        .sample_frames(
+            &mesh,
+            |f| {
+                let n = out.frames[f].radiance.len();
+                Ok((out.frames[f].radiance.clone(), vec![true; n]))
+            },
+            |_| {},
+        )
+        .unwrap();
+    (mesh, points, traces, truth)
+}
+
+fn params() -> Params {
+    Params {
+        iterations: 2,
+        lighting_points: 400,
+        lighting_rows: 4000,
+        ..Params::default()
+    }
+}
+
+#[test]
+fn reconstruction_lowers_the_objective_and_resumes_to_the_same_result() {
+    let (_mesh, points, traces, truth) = small_capture();
+    let solver = Solver::new(&traces, params(), &NoProgress);
+    let mut ck = solver.initialise().unwrap();
+    let init_objective = ck.history[0].objective;
+    // Interrupt after one iteration: serialise the checkpoint as the CLI does.
+    solver.iterate(&mut ck).unwrap();
+    let saved = serde_json::to_string(&ck).unwrap();
+    let mut edges = CubeMap::new(8);
+    while ck.iteration < solver.params.iterations && !ck.converged {
+        edges = solver.iterate(&mut ck).unwrap();
+    }
+    let uninterrupted = solver.finish(ck, edges);
+    let mut resumed: afm_core::recon::Checkpoint = serde_json::from_str(&saved).unwrap();
+    let mut edges = CubeMap::new(8);
+    while resumed.iteration < solver.params.iterations && !resumed.converged {
+        edges = solver.iterate(&mut resumed).unwrap();
+    }
+    let resumed = solver.finish(resumed, edges);
+    assert_eq!(
+        uninterrupted.checkpoint.points, resumed.checkpoint.points,
+        "resume must not change the result"
+    );
+    assert_eq!(uninterrupted.lighting, resumed.lighting);
+
+    let last = uninterrupted.checkpoint.history.last().unwrap().objective;
+    assert!(
+        last < init_objective,
+        "objective {init_objective} -> {last}"
+    );
+    let maps = &uninterrupted.maps;
+    let valid = maps.valid.iter().filter(|v| **v).count();
+    assert!(
+        valid as f32 > 0.8 * points.len() as f32,
+        "{valid} of {} valid",
+        points.len()
+    );
+    for t in 0..maps.len() {
+        for v in maps.diffuse_albedo[t]
+            .iter()
+            .chain(&maps.specular_albedo[t])
+            .chain(&maps.ndf[t])
+        {
+            assert!(v.is_finite() && *v >= 0.0);
+        }
+    }
+    // The diffuse-only patch must come out more diffuse (relative to its specular part)
+    // than the metal-like one: a check that the albedo stage separates the two terms.
+    let share = |pred: &dyn Fn(&afm_core::brdf::Microfacet) -> bool| -> f32 {
+        let (mut d, mut s) = (0.0, 0.0);
+        for p in 0..points.len() {
+            let t = points.map_index[p] as usize;
+            if maps.valid[t] && pred(&truth[p]) {
+                d += Vec3::from_array(maps.diffuse_albedo[t]).element_sum();
+                s += Vec3::from_array(maps.specular_albedo[t]).element_sum() * 0.017;
+            }
+        }
+        d / (d + s).max(1e-12)
+    };
+    let diffuse_share = share(&|m| m.rho_s == Vec3::ZERO);
+    let metal_share = share(&|m| m.rho_s.x > 10.0);
+    assert!(
+        diffuse_share > metal_share,
+        "diffuse patch {diffuse_share} vs metal patch {metal_share}"
+    );
+}
+
+#[test]
+fn a_capture_without_motion_is_refused_with_a_reason() {
+    let mesh = Mesh::uv_sphere(1.0, 12, 24);
+    let camera = Camera::look_at_orthographic(Vec3::new(0.0, 0.0, 5.0), Vec3::ZERO, 16, 16, 2.3);
+    let points = SurfacePoints::uv_atlas(&mesh, 8, 8).unwrap();
+    let traces = TraceSet::new(points, camera, vec![glam::Mat4::IDENTITY; 20]);
+    let err = afm_core::recon::check_solvable(&traces, &Params::default()).unwrap_err();
+    assert!(err.to_string().contains("no motion"), "{err}");
+    let few = TraceSet::new(
+        SurfacePoints::uv_atlas(&mesh, 8, 8).unwrap(),
+        camera,
+        vec![glam::Mat4::IDENTITY; 3],
+    );
+    let err = afm_core::recon::check_solvable(&few, &Params::default()).unwrap_err();
+    assert!(err.to_string().contains("3 frames"), "{err}");
+}
