@@ -238,7 +238,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         "specular_albedo": aligned_json(&specular),
         "ndf": ndf,
         "notes": notes,
-        "seconds": stages.to_json(),
+        "seconds": stages.seconds_json(),
     });
     if let Some(out) = &a.out {
         write_report(out, &report)?;

@@ -85,7 +85,7 @@ impl Stages {
     }
 
     /// Seconds per stage as a JSON object.
-    pub fn to_json(&mut self) -> serde_json::Value {
+    pub fn seconds_json(&mut self) -> serde_json::Value {
         self.finish();
         let mut m = serde_json::Map::new();
         for (n, d) in &self.done {
