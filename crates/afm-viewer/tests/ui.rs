@@ -12,7 +12,7 @@ use afm_core::points::PointLayout;
 use afm_core::result::{write_result, MaterialMaps, ResultFile};
 use afm_viewer::{fmt_rgb, tone_map_pixel, MapKind, ViewerApp, FRAME_IMAGE_LABEL, MAP_IMAGE_LABEL};
 use egui::accesskit::Role;
-use egui_kittest::kittest::{NodeT, Queryable};
+use egui_kittest::kittest::Queryable;
 use egui_kittest::Harness;
 use glam::{Mat4, Vec3};
 use serde_json::json;
@@ -133,11 +133,12 @@ fn capture_shows_summary_frames_pose_and_pixel_values() {
     assert_eq!(harness.state().frame_decodes(), 1);
 
     // Move the frame slider to the last frame: the pixel's value and the pose change.
-    let pose_before: Vec<String> = harness
-        .query_all_by_label_contains(".")
-        .filter_map(|n| n.accesskit_node().label())
-        .collect();
-    harness.get_by_label("frame").set_value_accesskit(2.0);
+    // Frame 0's pose is the identity.
+    assert!(harness.query_by_label("  0.2000").is_none());
+    assert!(harness.query_by_label("  0.5403").is_none());
+    harness
+        .get_by_role_and_label(Role::Slider, "frame")
+        .set_value_accesskit(2.0);
     harness.run();
     assert_eq!(harness.state().frame(), 2);
     harness.get_by_label("frame 2 / 3: frames/00002.exr");
@@ -145,13 +146,9 @@ fn capture_shows_summary_frames_pose_and_pixel_values() {
     assert!(harness
         .query_by_label(&format!("radiance: {}", fmt_rgb(frame_pixel(0, 4, 3))))
         .is_none());
-    let pose_after: Vec<String> = harness
-        .query_all_by_label_contains(".")
-        .filter_map(|n| n.accesskit_node().label())
-        .collect();
-    assert_ne!(pose_before, pose_after);
-    // The translation 0.2 of frame 2 is in the pose grid.
+    // Frame 2's pose: the translation 0.2 and cos(1 rad) = 0.5403 (twice, in the rotation).
     harness.get_by_label("  0.2000");
+    assert_eq!(harness.query_all_by_label("  0.5403").count(), 2);
 
     // Decoding and tone mapping ran once per new frame, not once per UI pass.
     assert_eq!(harness.state().frame_decodes(), 2);
