@@ -161,11 +161,13 @@ mod tests {
         assert_eq!(parse_size("24x16").unwrap(), (24, 16));
         assert!(parse_size("24").is_err());
         assert!(parse_size("0x4").is_err());
-        let gpu = backend("gpu")
+        let bad = backend("tpu")
             .err()
             .map(|e| e.to_string())
             .unwrap_or_default();
-        assert!(gpu.contains("not built"), "{gpu}");
-        assert_eq!(backend("auto").unwrap().name(), "cpu");
+        assert!(bad.contains("tpu"), "{bad}");
+        assert_eq!(backend("cpu").unwrap().name(), "cpu");
+        // `auto` picks by the adapter (the CPU on lavapipe or without any adapter).
+        assert!(backend("auto").is_ok());
     }
 }
