@@ -26,6 +26,16 @@ use rayon::prelude::*;
 /// Number of faces of a cube map.
 pub const FACES: usize = 6;
 
+/// `(face, column, row)` of each face in the horizontal cross (in units of `n`).
+const CROSS_PLACEMENT: [(usize, usize, usize); 6] = [
+    (0, 2, 1),
+    (1, 0, 1),
+    (2, 1, 0),
+    (3, 1, 2),
+    (4, 1, 1),
+    (5, 3, 1),
+];
+
 /// A cube map of RGB radiance (linear, the capture's units).
 #[derive(Clone, Debug, PartialEq)]
 pub struct CubeMap {
@@ -479,15 +489,7 @@ impl CubeMap {
         let (w, h) = (4 * n, 3 * n);
         let mut img = vec![Vec3::ZERO; w * h];
         // (face, column, row) of each face in the cross.
-        let place = [
-            (0, 2, 1),
-            (1, 0, 1),
-            (2, 1, 0),
-            (3, 1, 2),
-            (4, 1, 1),
-            (5, 3, 1),
-        ];
-        for (face, cx, cy) in place {
+        for (face, cx, cy) in CROSS_PLACEMENT {
             for j in 0..n {
                 for i in 0..n {
                     img[(cy * n + j) * w + cx * n + i] = self.data[self.index(face, i, j)];
@@ -504,15 +506,7 @@ impl CubeMap {
         }
         let n = w / 4;
         let mut out = CubeMap::new(n);
-        let place = [
-            (0, 2, 1),
-            (1, 0, 1),
-            (2, 1, 0),
-            (3, 1, 2),
-            (4, 1, 1),
-            (5, 3, 1),
-        ];
-        for (face, cx, cy) in place {
+        for (face, cx, cy) in CROSS_PLACEMENT {
             for j in 0..n {
                 for i in 0..n {
                     let k = out.index(face, i, j);

@@ -164,18 +164,7 @@ impl TraceBackend for BruteForce {
         materials: &[Microfacet],
         queries: &[TraceQuery],
     ) -> crate::Result<Vec<Vec3>> {
-        check_queries(materials, queries)?;
-        Ok(queries
-            .par_iter()
-            .map(|q| {
-                Self::eval_one(
-                    env,
-                    &materials[q.material as usize],
-                    q.normal_world,
-                    q.view_world,
-                )
-            })
-            .collect())
+        eval_queries(env, materials, queries, Self::eval_one)
     }
 }
 
@@ -337,19 +326,30 @@ impl TraceBackend for Prefiltered {
         materials: &[Microfacet],
         queries: &[TraceQuery],
     ) -> crate::Result<Vec<Vec3>> {
-        check_queries(materials, queries)?;
-        Ok(queries
-            .par_iter()
-            .map(|q| {
-                Self::eval_one(
-                    env,
-                    &materials[q.material as usize],
-                    q.normal_world,
-                    q.view_world,
-                )
-            })
-            .collect())
+        eval_queries(env, materials, queries, Self::eval_one)
     }
+}
+
+/// Evaluates every query in parallel with a per-query evaluator, after checking that each
+/// names an existing material (shared by the CPU backends).
+fn eval_queries(
+    env: &Lighting,
+    materials: &[Microfacet],
+    queries: &[TraceQuery],
+    eval: fn(&Lighting, &Microfacet, Vec3, Vec3) -> Vec3,
+) -> crate::Result<Vec<Vec3>> {
+    check_queries(materials, queries)?;
+    Ok(queries
+        .par_iter()
+        .map(|q| {
+            eval(
+                env,
+                &materials[q.material as usize],
+                q.normal_world,
+                q.view_world,
+            )
+        })
+        .collect())
 }
 
 fn check_queries(materials: &[Microfacet], queries: &[TraceQuery]) -> crate::Result<()> {
