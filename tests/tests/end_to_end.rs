@@ -5,10 +5,12 @@
 use afm_core::camera::Camera;
 use afm_core::cubemap::CubeMap;
 use afm_core::envmap::Procedural;
-use afm_core::integral::Prefiltered;
+use afm_core::eval::{image_error, novel_poses};
+use afm_core::integral::{Lighting, Prefiltered};
 use afm_core::mesh::Mesh;
 use afm_core::points::SurfacePoints;
 use afm_core::recon::{NoProgress, Params, Solver, TraceSet};
+use afm_core::relight::Relightable;
 use afm_core::synth::{MaterialLayout, MaterialParams, Perturbations, RotationPlan, SynthScene};
 use glam::Vec3;
 
@@ -17,9 +19,10 @@ fn small_capture() -> (
     SurfacePoints,
     TraceSet,
     Vec<afm_core::brdf::Microfacet>,
+    Camera,
 ) {
     let mesh = Mesh::uv_sphere(1.0, 24, 48);
-    let camera = Camera::look_at_orthographic(Vec3::new(0.0, 0.0, 5.0), Vec3::ZERO, 40, 40, 2.3);
+    let camera = Camera::look_at_orthographic(Vec3::new(0.0, 0.0, 5.0), Vec3::ZERO, 64, 64, 2.3);
     let scene = SynthScene {
         mesh: mesh.clone(),
         materials: MaterialLayout::Patchwork {
@@ -51,7 +54,7 @@ fn small_capture() -> (
             |_| {},
         )
         .unwrap();
-    (mesh, points, traces, truth)
+    (mesh, points, traces, truth, camera)
 }
 
 fn params() -> Params {
@@ -65,7 +68,7 @@ fn params() -> Params {
 
 #[test]
 fn reconstruction_lowers_the_objective_and_resumes_to_the_same_result() {
-    let (_mesh, points, traces, truth) = small_capture();
+    let (mesh, points, traces, truth, camera) = small_capture();
     let solver = Solver::new(&traces, params(), &NoProgress);
     let mut ck = solver.initialise().unwrap();
     let init_objective = ck.history[0].objective;
@@ -129,7 +132,32 @@ fn reconstruction_lowers_the_objective_and_resumes_to_the_same_result() {
         diffuse_share > metal_share,
         "diffuse patch {diffuse_share} vs metal patch {metal_share}"
     );
+
+    // Relit under an environment the capture did not use, at poses it did not contain:
+    // the scale-invariant relative RMSE of `afm eval`, truth against result.
+    let truth_maps = afm_core::synth::truth_maps(&points, &truth);
+    let truth_model = Relightable::from_maps(mesh.clone(), &truth_maps).unwrap();
+    let result_model = Relightable::from_maps(mesh, maps).unwrap();
+    let lighting = Lighting::new(Procedural::RoomWindows.to_cubemap(32));
+    let poses = novel_poses(3, 5, Vec3::ZERO, &traces.poses, 5f32.to_radians());
+    let render = |m: &Relightable| -> Vec<afm_core::render::RenderedImage> {
+        poses
+            .iter()
+            .map(|p| m.render(&lighting, &Prefiltered, &camera, *p, 1).unwrap())
+            .collect()
+    };
+    let err = image_error(&render(&truth_model), &render(&result_model))
+        .unwrap()
+        .unwrap()
+        .error;
+    eprintln!("relit error under room: {err:.4}");
+    // A regression bound on what this tiny capture reaches (16x16 points, 60 frames, two
+    // iterations); the 10% is measured on larger captures with `afm eval`.
+    assert!(err < RELIT_ERROR_BOUND, "relit error {err}");
 }
+
+/// What the small end-to-end capture must stay below.
+const RELIT_ERROR_BOUND: f64 = 0.20;
 
 #[test]
 fn a_capture_without_motion_is_refused_with_a_reason() {

@@ -31,6 +31,8 @@ enum Command {
     Bench(cmd::bench::BenchArgs),
     /// Recover diffuse/specular albedo, NDF and lighting from a capture (the paper's §4).
     Reconstruct(cmd::reconstruct::ReconstructArgs),
+    /// Diagnostics against ground truth (each stage alone given the truth).
+    Validate(cmd::validate::ValidateArgs),
     /// The embedded default job: synthesise a patchwork sphere, reconstruct it, score it.
     Demo(DemoArgs),
 }
@@ -42,11 +44,14 @@ struct DemoArgs {
     #[arg(long, default_value = "afm-demo")]
     out: std::path::PathBuf,
     /// Surface points per atlas axis.
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = 24)]
     points: u32,
     /// Frames of the capture.
-    #[arg(long, default_value_t = 120)]
+    #[arg(long, default_value_t = 96)]
     frames: u32,
+    /// Iterations of the reconstruction after the initialisation.
+    #[arg(long, default_value_t = 2)]
+    iterations: u32,
 }
 
 /// `afm demo`: four materials on a sphere under the procedural studio (sharp-edged soft
@@ -57,7 +62,10 @@ fn demo(a: DemoArgs) -> anyhow::Result<()> {
     let res = a.out.join("result");
     let s = |p: &std::path::Path| p.to_string_lossy().into_owned();
     let pts = format!("{0}x{0}", a.points);
-    let img = (2 * a.points).to_string();
+    // Four pixels per point along each axis: the traces then sample each point's own
+    // radiance rather than a blend of its neighbours'.
+    let img = (4 * a.points).to_string();
+    let iterations = a.iterations.to_string();
     let frames = a.frames.to_string();
     let steps: Vec<Vec<String>> = vec![
         vec![
@@ -99,7 +107,7 @@ fn demo(a: DemoArgs) -> anyhow::Result<()> {
             "--points",
             &pts,
             "--iterations",
-            "3",
+            &iterations,
         ]
         .into_iter()
         .map(String::from)
@@ -114,6 +122,8 @@ fn demo(a: DemoArgs) -> anyhow::Result<()> {
             "64",
             "--out",
             &s(&a.out.join("report.json")),
+            "--figures",
+            &s(&a.out.join("figures")),
         ]
         .into_iter()
         .map(String::from)
@@ -141,6 +151,7 @@ fn dispatch(c: Command) -> anyhow::Result<()> {
         Command::Info(a) => cmd::info::run(a),
         Command::Bench(a) => cmd::bench::run(a),
         Command::Reconstruct(a) => cmd::reconstruct::run(a),
+        Command::Validate(a) => cmd::validate::run(a),
         Command::Demo(a) => demo(a),
     }
 }

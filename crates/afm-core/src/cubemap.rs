@@ -363,6 +363,62 @@ impl CubeMap {
         (a * (1.0 - fu) + b * fu) * (1.0 - fv) + (c * (1.0 - fu) + e * fu) * fv
     }
 
+    /// The texels and weights of [`CubeMap::lookup`] at `d`: `lookup(d)` equals
+    /// `sum w_k data[k]` over the taps `f(k, w_k)` reports (up to 16 across seams; a
+    /// texel may be reported more than once). Used to build forward operators that are
+    /// exactly linear in a bilinearly interpolated map.
+    pub fn bilinear_taps(&self, d: Vec3, mut f: impl FnMut(usize, f32)) {
+        let (face, s, t) = direction_to_face(d);
+        let n = self.n as f32;
+        let u = (s + 1.0) * 0.5 * n - 0.5;
+        let v = (t + 1.0) * 0.5 * n - 0.5;
+        let i0 = u.floor();
+        let j0 = v.floor();
+        let fu = u - i0;
+        let fv = v - j0;
+        let mut fetch = |i: f32, j: f32, w: f32| {
+            if w == 0.0 {
+                return;
+            }
+            if i >= 0.0 && j >= 0.0 && i < n && j < n {
+                f(self.index(face, i as usize, j as usize), w);
+            } else {
+                let s = 2.0 * (i + 0.5) / n - 1.0;
+                let t = 2.0 * (j + 0.5) / n - 1.0;
+                let (f2, s2, t2) = direction_to_face(face_to_direction(face, s, t));
+                self.taps_on_face(f2, s2, t2, w, &mut f);
+            }
+        };
+        fetch(i0, j0, (1.0 - fu) * (1.0 - fv));
+        fetch(i0 + 1.0, j0, fu * (1.0 - fv));
+        fetch(i0, j0 + 1.0, (1.0 - fu) * fv);
+        fetch(i0 + 1.0, j0 + 1.0, fu * fv);
+    }
+
+    fn taps_on_face(&self, face: usize, s: f32, t: f32, w: f32, f: &mut impl FnMut(usize, f32)) {
+        if self.n == 1 {
+            f(face, w);
+            return;
+        }
+        let n = self.n as f32;
+        let u = ((s + 1.0) * 0.5 * n - 0.5).clamp(0.0, n - 1.0);
+        let v = ((t + 1.0) * 0.5 * n - 0.5).clamp(0.0, n - 1.0);
+        let i0 = (u.floor() as usize).min(self.n.saturating_sub(2));
+        let j0 = (v.floor() as usize).min(self.n.saturating_sub(2));
+        let fu = u - i0 as f32;
+        let fv = v - j0 as f32;
+        for (i, j, wk) in [
+            (i0, j0, (1.0 - fu) * (1.0 - fv)),
+            (i0 + 1, j0, fu * (1.0 - fv)),
+            (i0, j0 + 1, (1.0 - fu) * fv),
+            (i0 + 1, j0 + 1, fu * fv),
+        ] {
+            if wk != 0.0 {
+                f(self.index(face, i, j), w * wk);
+            }
+        }
+    }
+
     /// Bilinear lookup within one face, clamping at its edges.
     fn lookup_on_face(&self, face: usize, s: f32, t: f32) -> Vec3 {
         let n = self.n as f32;
@@ -660,6 +716,29 @@ pub fn equirect_lookup(width: usize, height: usize, pixels: &[Vec3], d: Vec3) ->
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn bilinear_taps_reproduce_lookup() {
+        let map = CubeMap::from_fn(8, |d| {
+            Vec3::new(d.x.exp(), (2.0 * d.y).sin() + 2.0, d.z * d.z)
+        });
+        let mut rng = crate::synth::Rng::new(11);
+        for _ in 0..2000 {
+            let d = Vec3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
+            let mut acc = Vec3::ZERO;
+            let mut wsum = 0.0;
+            map.bilinear_taps(d, |k, w| {
+                acc += map.data[k] * w;
+                wsum += w;
+            });
+            let want = map.lookup(d);
+            assert!(
+                (acc - want).abs().max_element() < 1e-4,
+                "{d}: {acc} vs {want}"
+            );
+            assert!((wsum - 1.0).abs() < 1e-4);
+        }
+    }
     use std::f32::consts::PI;
 
     #[test]

@@ -74,6 +74,20 @@ impl TabulatedNdf {
         self.eval(cos_theta_h.clamp(-1.0, 1.0).acos())
     }
 
+    /// Half width at half maximum (rad): where `D` first falls to half of `D(0)` (the
+    /// support `lambda` if it never does). The scale on which a lobe's core varies.
+    pub fn half_max_rad(&self) -> f32 {
+        let half = 0.5 * self.samples[0];
+        for k in 1..NDF_SAMPLES {
+            let (a, b) = (self.samples[k - 1], self.samples[k]);
+            if b <= half {
+                let f = if a > b { (a - half) / (a - b) } else { 0.0 };
+                return (k as f32 - 1.0 + f.clamp(0.0, 1.0)) * self.step_rad();
+            }
+        }
+        self.lambda_rad
+    }
+
     /// Weights of the 32 samples in `D(theta_h)` (the hat basis): `D = sum_k w_k D_k`.
     /// Returns the lower index and the weight of the upper one, or `None` beyond lambda.
     #[inline]

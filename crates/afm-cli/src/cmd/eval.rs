@@ -45,6 +45,10 @@ pub struct EvalArgs {
     /// Cube-map texels per edge (a power of two).
     #[arg(long, default_value_t = 128)]
     pub env_n: usize,
+    /// Write PNG figures here: per environment the first view as truth | recovered |
+    /// error heat map, the recovered lighting, and the NDF plots per truth material.
+    #[arg(long)]
+    pub figures: Option<PathBuf>,
     /// Samples per pixel axis (odd).
     #[arg(long, default_value_t = 1)]
     pub spp: u32,
@@ -148,11 +152,35 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
             bar.inc(1);
         }
         let e = image_error(&t_imgs, &r_imgs)?;
+        if let (Some(dir), Some(err)) = (&a.figures, &e) {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+            let label: String = spec
+                .label()
+                .chars()
+                .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
+                .collect();
+            super::figures::write_side_by_side(
+                &dir.join(format!("relit_{label}.png")),
+                &t_imgs[0],
+                &r_imgs[0],
+                err.scale,
+            )?;
+        }
         rows.push((spec.label(), e));
     }
     bar.finish_and_clear();
 
     stages.start("maps");
+    if let Some(dir) = &a.figures {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        super::figures::write_ndf_plots(&dir.join("ndf.png"), &truth.maps, &result.maps)?;
+        if let Some(env) = result.lighting() {
+            super::figures::write_lighting_png(&dir.join("lighting_recovered.png"), &env, 512)?;
+        }
+        if let Some(env) = truth.lighting() {
+            super::figures::write_lighting_png(&dir.join("lighting_truth.png"), &env, 512)?;
+        }
+    }
     let map_err =
         |what: &str, r: afm_core::Result<Option<AlignedError>>, notes: &mut Vec<String>| match r {
             Ok(e) => e,

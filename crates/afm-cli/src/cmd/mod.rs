@@ -3,10 +3,12 @@
 
 pub mod bench;
 pub mod eval;
+pub mod figures;
 pub mod info;
 pub mod reconstruct;
 pub mod relight;
 pub mod synth;
+pub mod validate;
 
 use std::time::{Duration, Instant};
 

@@ -43,8 +43,23 @@ pub struct ReconstructArgs {
 }
 
 /// indicatif behind the core's `Progress` trait.
-struct Bars {
+pub struct Bars {
     bar: Mutex<Option<ProgressBar>>,
+}
+
+impl Bars {
+    /// No bar yet; each stage makes its own.
+    pub fn new() -> Bars {
+        Bars {
+            bar: Mutex::new(None),
+        }
+    }
+}
+
+impl Default for Bars {
+    fn default() -> Self {
+        Self::new()
+    }
 }
 
 impl Progress for Bars {
@@ -93,48 +108,47 @@ fn checkpoint_path(out: &Path) -> PathBuf {
     out.join("checkpoint.json")
 }
 
-/// Runs the command.
-pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
-    let mut stages = Stages::default();
-    stages.start("preprocessing");
-    let capture = Capture::load(&a.capture)?;
+/// Loads a capture, its mesh and the traces of the `--points` point set.
+pub fn load_traces(capture: &Path, points: &str) -> anyhow::Result<(Capture, TraceSet)> {
+    let capture = Capture::load(capture)?;
     let mesh = Mesh::load(&capture.mesh_path()).with_context(|| {
         format!(
             "loading the mesh named by {}",
             capture.dir.join("capture.json").display()
         )
     })?;
-    let points = match parse_points(&a.points)? {
+    let set = match parse_points(points)? {
         Some((w, h)) => SurfacePoints::uv_atlas(&mesh, w, h)?,
         None => SurfacePoints::vertices(&mesh),
     };
-    if points.is_empty() {
+    if set.is_empty() {
         bail!(
             "the mesh {} gives no surface points at --points {}",
             capture.mesh_path().display(),
-            a.points
+            points
         );
     }
-    let mut params = Params {
-        seed: a.seed,
-        ..Params::default()
-    };
-    if let Some(p) = &a.params {
-        let text =
-            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-        let mut base = serde_json::to_value(&params)?;
-        let over: serde_json::Value =
-            serde_json::from_str(&text).with_context(|| format!("{}: not JSON", p.display()))?;
-        merge(&mut base, over);
-        params = serde_json::from_value(base)
-            .with_context(|| format!("{}: bad parameter values", p.display()))?;
-    }
+    let bar = progress(capture.frames.len(), "traces");
+    let traces = TraceSet::from_capture(&capture, &mesh, set, |_| bar.inc(1))?;
+    bar.finish_and_clear();
+    Ok((capture, traces))
+}
+
+/// Runs the command.
+pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
+    let mut stages = Stages::default();
+    stages.start("preprocessing");
+    let (capture, traces) = load_traces(&a.capture, &a.points)?;
+    let mut params = load_params(
+        a.params.as_deref(),
+        Params {
+            seed: a.seed,
+            ..Params::default()
+        },
+    )?;
     if let Some(n) = a.iterations {
         params.iterations = n;
     }
-    let bar = progress(capture.frames.len(), "traces");
-    let traces = TraceSet::from_capture(&capture, &mesh, points, |_| bar.inc(1))?;
-    bar.finish_and_clear();
     let observations = traces.valid.iter().filter(|v| **v).count();
     eprintln!(
         "{} points x {} frames, {observations} observations ({:.0} MiB of traces)",
@@ -143,9 +157,7 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
         (traces.radiance.len() * 13) as f64 / (1 << 20) as f64
     );
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let bars = Bars {
-        bar: Mutex::new(None),
-    };
+    let bars = Bars::new();
     let solver = Solver::new(&traces, params.clone(), &bars);
     let sig = afm_core::recon::input_signature(&traces);
     let cpath = checkpoint_path(&a.out);
@@ -267,6 +279,19 @@ fn relative_capture(out: &Path, capture_dir: &Path) -> String {
         rel.push(part);
     }
     rel.to_string_lossy().into_owned()
+}
+
+/// `base` with the overrides of a JSON file of `Params` keys applied.
+pub fn load_params(file: Option<&Path>, base: Params) -> anyhow::Result<Params> {
+    let Some(p) = file else {
+        return Ok(base);
+    };
+    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+    let mut value = serde_json::to_value(&base)?;
+    let over: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}: not JSON", p.display()))?;
+    merge(&mut value, over);
+    serde_json::from_value(value).with_context(|| format!("{}: bad parameter values", p.display()))
 }
 
 fn merge(base: &mut serde_json::Value, over: serde_json::Value) {

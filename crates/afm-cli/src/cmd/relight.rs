@@ -76,6 +76,21 @@ pub fn open_result(path: &Path) -> anyhow::Result<OpenedResult> {
 }
 
 impl OpenedResult {
+    /// The result's lighting (its horizontal cube cross), if it can be read.
+    pub fn lighting(&self) -> Option<afm_core::cubemap::CubeMap> {
+        let img = afm_core::io::read_rgb_f32(&self.dir.join(&self.file.lighting_cube)).ok()?;
+        let px: Vec<glam::Vec3> = img
+            .data
+            .iter()
+            .map(|v| glam::Vec3::from_array(*v))
+            .collect();
+        afm_core::cubemap::CubeMap::from_horizontal_cross(
+            img.width as usize,
+            img.height as usize,
+            &px,
+        )
+    }
+
     /// The mesh: `override_path` if given, else the capture's.
     pub fn mesh(&self, override_path: Option<&Path>) -> anyhow::Result<Mesh> {
         if let Some(p) = override_path {

@@ -46,6 +46,13 @@ pub struct WalkParams {
     /// the reconstruction; where `N * K * mean column length` exceeds this, `N` is
     /// reduced (reported in the statistics).
     pub max_work_per_level: f64,
+    /// Projected-gradient iterations that precede the random walk at every level (not
+    /// in the paper; 0 turns them off). Algorithm 1 moves one texel by one quantum per
+    /// accepted step, so on fine levels its budget runs out long before the lighting
+    /// settles; a few dozen projected Barzilai-Borwein steps on the same objective (the
+    /// `|d|^0.8` prior smoothed at 1% of the mean) bring it close first, and the walk,
+    /// which only accepts decreases of the exact objective, refines from there.
+    pub presolve_iterations: usize,
 }
 
 impl Default for WalkParams {
@@ -59,10 +66,16 @@ impl Default for WalkParams {
             lambda: 0.01,
             exponent: 0.8,
             lambda_reg: 0.01,
-            max_work_per_level: 6e7,
+            max_work_per_level: 2e7,
+            presolve_iterations: 40,
         }
     }
 }
+
+/// Most children per texel edge when integrating a kernel on a finer level.
+pub const MAX_KERNEL_SPLIT: usize = 16;
+/// Finest level the kernel integration descends to.
+pub const MAX_KERNEL_N: usize = 512;
 
 /// One observation for the lighting solve.
 #[derive(Clone, Copy, Debug)]
@@ -131,11 +144,39 @@ fn neighbour_table(geo: &CubeGeometry) -> Vec<[u32; 4]> {
 }
 
 impl LightingProblem {
-    /// Builds the kernel `k_im / rho_s = D(theta_h) G F / (4 cos_o) dw_m` of every
-    /// observation over the texels of level `n`.
+    /// Builds the kernel `k_im / rho_s = integral over texel m of D(theta_h) G F / (4 cos_o) dw`
+    /// of every observation over the texels of level `n`.
+    ///
+    /// A sharp lobe varies within one coarse texel, and sampling the kernel at texel
+    /// centres alone aliases it (a lobe that falls between centres gets no kernel at all).
+    /// Texels near the lobe's core are therefore integrated on their children at a finer
+    /// level whose texels are no wider than the core's half width at half maximum, each
+    /// child spread over the coarse texels by the weights of the bilinear lookup: the row
+    /// is then exactly the lobe's integral of the bilinearly interpolated lighting, which
+    /// is what the lighting means everywhere else (it is stored upsampled).
     pub fn new(n: usize, obs: Vec<LightingObservation>, materials: &[Microfacet]) -> Self {
         let geo = CubeGeometry::new(n);
         let texel = std::f32::consts::FRAC_PI_2 / n as f32;
+        // Subdivision factor per material, and the fine geometries it needs.
+        let split: Vec<usize> = materials
+            .iter()
+            .map(|m| {
+                let hw = m.ndf.half_max_rad().max(1e-4);
+                // A w_i lobe is about twice as wide as its NDF; children no wider than hw.
+                let s = (texel / hw).ceil().max(1.0) as usize;
+                s.next_power_of_two()
+                    .min(MAX_KERNEL_SPLIT)
+                    .min((MAX_KERNEL_N / n).max(1))
+            })
+            .collect();
+        let mut levels: Vec<usize> = split.iter().filter(|&&s| s > 1).cloned().collect();
+        levels.sort_unstable();
+        levels.dedup();
+        let fine: Vec<(usize, CubeGeometry)> = levels
+            .par_iter()
+            .map(|&s| (s, CubeGeometry::new(n * s)))
+            .collect();
+        let coarse = CubeMap::new(n);
         let rows: Vec<Vec<(u32, f32)>> = obs
             .par_iter()
             .map(|o| {
@@ -149,16 +190,56 @@ impl LightingProblem {
                 }
                 let r = (2.0 * co * nrm - wo).normalize();
                 let cone = (2.0 * m.ndf.lambda_rad + 1.5 * texel).min(std::f32::consts::PI);
+                let s = split[o.material as usize];
+                let fgeo = fine.iter().find(|(f, _)| *f == s).map(|(_, g)| g);
+                // Texels whose centre lies within this angle of r hold the core.
+                let core_cos = (6.0 * m.ndf.half_max_rad() + 1.5 * texel)
+                    .min(std::f32::consts::PI)
+                    .cos();
+                let kernel = |wi: Vec3, dw: f32| -> f32 {
+                    match specular_geometry(&m.shadow, nrm, wi, wo, FRESNEL_IOR) {
+                        Some((th, gf)) => m.ndf.eval(th) * gf * dw,
+                        None => 0.0,
+                    }
+                };
                 geo.for_each_in_cone(r, cone, |k| {
                     let wi = geo.direction[k];
-                    if let Some((th, gf)) = specular_geometry(&m.shadow, nrm, wi, wo, FRESNEL_IOR) {
-                        let d = m.ndf.eval(th);
-                        if d > 0.0 {
-                            out.push((k as u32, d * gf * geo.solid_angle_sr[k]));
+                    match fgeo {
+                        Some(fg) if wi.dot(r) >= core_cos => {
+                            let face = k / (n * n);
+                            let j = (k / n) % n;
+                            let i = k % n;
+                            let fnn = n * s;
+                            for b in 0..s {
+                                for a in 0..s {
+                                    let c = face * fnn * fnn + (j * s + b) * fnn + (i * s + a);
+                                    let v = kernel(fg.direction[c], fg.solid_angle_sr[c]);
+                                    if v > 0.0 {
+                                        coarse.bilinear_taps(fg.direction[c], |t, w| {
+                                            out.push((t as u32, v * w));
+                                        });
+                                    }
+                                }
+                            }
+                        }
+                        _ => {
+                            let v = kernel(wi, geo.solid_angle_sr[k]);
+                            if v > 0.0 {
+                                out.push((k as u32, v));
+                            }
                         }
                     }
                 });
-                out
+                // Merge the taps per texel.
+                out.sort_unstable_by_key(|e| e.0);
+                let mut merged: Vec<(u32, f32)> = Vec::with_capacity(out.len());
+                for (t, v) in out {
+                    match merged.last_mut() {
+                        Some(last) if last.0 == t => last.1 += v,
+                        _ => merged.push((t, v)),
+                    }
+                }
+                merged
             })
             .collect();
         let mut row_start = Vec::with_capacity(rows.len() + 1);
@@ -267,6 +348,7 @@ impl LightingProblem {
                     .zip(&pred)
                     .map(|(o, p)| o.specular_observed[c] - p[c])
                     .collect();
+                let (e0, res0) = self.presolve_channel(c, e0, res0, params);
                 self.walk_channel(
                     c,
                     e0,
@@ -290,6 +372,138 @@ impl LightingProblem {
         stats.objective_before = before;
         stats.objective_after = after;
         (out, stats)
+    }
+
+    /// `sum_i w_i rho_i k_im x_i` for every texel `m` (the operator's transpose).
+    fn transpose_apply(&self, rho: &[f32], w: &[f32], x: &[f32]) -> Vec<f32> {
+        (0..self.geo.len())
+            .into_par_iter()
+            .map(|m| {
+                let mut acc = 0.0f32;
+                for j in self.col_start[m] as usize..self.col_start[m + 1] as usize {
+                    let i = self.col_row[j] as usize;
+                    acc += w[i] * rho[i] * self.col_value[j] * x[i];
+                }
+                acc
+            })
+            .collect()
+    }
+
+    /// `rho_i (K e)_i` for every row.
+    fn apply(&self, rho: &[f32], e: &[f32]) -> Vec<f32> {
+        (0..self.obs.len())
+            .into_par_iter()
+            .map(|i| {
+                let mut acc = 0.0f32;
+                for k in self.row_start[i] as usize..self.row_start[i + 1] as usize {
+                    acc += e[self.row_texel[k] as usize] * self.row_value[k];
+                }
+                acc * rho[i]
+            })
+            .collect()
+    }
+
+    /// Projected Barzilai-Borwein descent on eq. 16 with the prior smoothed (see
+    /// [`WalkParams::presolve_iterations`]); returns the lighting and its residuals.
+    fn presolve_channel(
+        &self,
+        c: usize,
+        mut e: Vec<f32>,
+        mut res: Vec<f32>,
+        p: &WalkParams,
+    ) -> (Vec<f32>, Vec<f32>) {
+        if p.presolve_iterations == 0 || self.obs.is_empty() {
+            return (e, res);
+        }
+        let k_texels = e.len();
+        let w: Vec<f32> = self.obs.iter().map(|o| o.weight).collect();
+        let rho: Vec<f32> = self.rho_s.iter().map(|r| r[c]).collect();
+        let y: Vec<f32> = self.obs.iter().map(|o| o.specular_observed[c]).collect();
+        let z: f64 = y
+            .iter()
+            .zip(&w)
+            .map(|(v, wi)| (wi * v * v) as f64)
+            .sum::<f64>()
+            .max(1e-30);
+        let mean_e = (e.iter().map(|v| *v as f64).sum::<f64>() / k_texels as f64).max(1e-12);
+        let prior_scale = p.lambda as f64 / (k_texels as f64 * mean_e.powf(p.exponent as f64));
+        let eps2 = (0.01 * mean_e).powi(2);
+        let half_p = 0.5 * p.exponent as f64;
+        let f_of = |e: &[f32], res: &[f32]| -> f64 {
+            let data: f64 = res
+                .iter()
+                .zip(&w)
+                .map(|(r, wi)| (wi * r * r) as f64)
+                .sum::<f64>()
+                / z;
+            let mut prior = 0.0f64;
+            for m in 0..k_texels {
+                for &j in &self.neighbours[m] {
+                    let d = (e[m] - e[j as usize]) as f64;
+                    prior += 0.5 * (d * d + eps2).powf(half_p);
+                }
+            }
+            data + prior * prior_scale
+        };
+        let grad_of = |e: &[f32], res: &[f32]| -> Vec<f32> {
+            let g = self.transpose_apply(&rho, &w, res);
+            (0..k_texels)
+                .map(|m| {
+                    let mut gp = 0.0f64;
+                    for &j in &self.neighbours[m] {
+                        let d = (e[m] - e[j as usize]) as f64;
+                        // Both (m, j) and (j, m) terms carry d: 2 * 0.5 * phi'(d).
+                        gp += p.exponent as f64 * d * (d * d + eps2).powf(half_p - 1.0);
+                    }
+                    (-2.0 * g[m] as f64 / z + prior_scale * gp) as f32
+                })
+                .collect()
+        };
+        let mut f = f_of(&e, &res);
+        let mut g = grad_of(&e, &res);
+        // First step: a fraction of the mean over the gradient's size.
+        let gmax = g.iter().fold(0.0f32, |a, b| a.max(b.abs())).max(1e-30);
+        let mut step = (0.05 * mean_e as f32) / gmax;
+        for _ in 0..p.presolve_iterations {
+            let mut accepted = false;
+            for _ in 0..20 {
+                let e_new: Vec<f32> = e
+                    .iter()
+                    .zip(&g)
+                    .map(|(v, gv)| (v - step * gv).max(0.0))
+                    .collect();
+                let pred = self.apply(&rho, &e_new);
+                let res_new: Vec<f32> = y.iter().zip(&pred).map(|(a, b)| a - b).collect();
+                let f_new = f_of(&e_new, &res_new);
+                if f_new <= f {
+                    let g_new = grad_of(&e_new, &res_new);
+                    // Barzilai-Borwein (BB1) step for the next iteration.
+                    let (mut ss, mut sy) = (0.0f64, 0.0f64);
+                    for m in 0..k_texels {
+                        let sd = (e_new[m] - e[m]) as f64;
+                        let yd = (g_new[m] - g[m]) as f64;
+                        ss += sd * sd;
+                        sy += sd * yd;
+                    }
+                    step = if sy > 0.0 {
+                        (ss / sy) as f32
+                    } else {
+                        step * 2.0
+                    };
+                    e = e_new;
+                    res = res_new;
+                    f = f_new;
+                    g = g_new;
+                    accepted = true;
+                    break;
+                }
+                step *= 0.3;
+            }
+            if !accepted {
+                break;
+            }
+        }
+        (e, res)
     }
 
     #[allow(clippy::type_complexity)]

@@ -23,6 +23,8 @@ pub mod edges;
 pub mod init;
 pub mod lighting;
 pub mod ndf_fit;
+pub mod oracle;
+pub mod refine;
 pub mod traces;
 
 use crate::brdf::{fresnel_dielectric, Microfacet, ShadowTable, FRESNEL_IOR};
@@ -65,6 +67,9 @@ pub struct Params {
     /// bandwidth would halt it earlier: early NDF estimates are too broad, and a lighting
     /// halted at their bandwidth would keep them so (the sharpness/blur ambiguity of §4).
     pub lighting_floor_n: usize,
+    /// Level the lighting is kept at between stages (bilinearly upsampled from the level
+    /// solved), so sharp lobes are evaluated against a resolved map.
+    pub lighting_store_n: usize,
     /// Finest level used for edge detection and the NDF design.
     pub edge_max_n: usize,
     /// Algorithm 1 and eq. 16.
@@ -73,6 +78,16 @@ pub struct Params {
     /// points, their frames evenly thinned).
     pub lighting_points: usize,
     pub lighting_rows: usize,
+    /// Frame pairs per point the §4.1 solve uses at most (evenly thinned).
+    pub ndf_pairs: usize,
+    /// Joint intensity-domain refinement of NDF and diffuse albedo after each §4.1
+    /// solve ([`refine`]; not in the paper).
+    pub refine: bool,
+    /// The refinement's lobes integrate the enhanced lighting `E_s` of §4.1 (the lighting
+    /// with its edges restored by the shock filter) rather than the current estimate.
+    pub refine_sharpened: bool,
+    /// Observations per point the refinement uses at most (evenly thinned).
+    pub refine_observations: usize,
     /// IRLS iterations of the robust albedo fit.
     pub albedo_irls: usize,
     /// Points with fewer valid observations are invalid (never seen well enough).
@@ -95,10 +110,15 @@ impl Default for Params {
             lighting_max_n: 128,
             lighting_min_n: 8,
             lighting_floor_n: 8,
+            lighting_store_n: 64,
             edge_max_n: 64,
             walk: lighting::WalkParams::default(),
             lighting_points: 3000,
-            lighting_rows: 24000,
+            lighting_rows: 12000,
+            ndf_pairs: 96,
+            refine: true,
+            refine_sharpened: true,
+            refine_observations: 160,
             albedo_irls: 4,
             min_observations: 8,
         }
@@ -193,7 +213,7 @@ pub struct Checkpoint {
 }
 
 /// Checkpoint format tag.
-pub const CHECKPOINT_FORMAT: &str = "afm-checkpoint/1";
+pub const CHECKPOINT_FORMAT: &str = "afm-checkpoint/2";
 
 /// The outcome of a reconstruction.
 pub struct Reconstruction {
@@ -282,7 +302,8 @@ impl<'a> Solver<'a> {
         }
     }
 
-    fn material(p: &PointState, shadow: bool) -> Microfacet {
+    /// The BRDF of a point's state (shadowing from its NDF when `shadow`).
+    pub fn material(p: &PointState, shadow: bool) -> Microfacet {
         let ndf = p.ndf();
         let sh = if shadow {
             ShadowTable::from_ndf(&ndf)
@@ -414,7 +435,7 @@ impl<'a> Solver<'a> {
             converged: false,
         };
         let t1 = Instant::now();
-        let (env, levels) = self.solve_lighting(&ck, &e0, false, 0)?;
+        let (env, levels) = self.solve_lighting(&ck, &e0, None, 0)?;
         // Eq. 17: the diffuse reflection baked into the lighting (rho_d = 0 so far).
         let (env, _rho) = init::diffuse_correction(&env);
         self.set_lighting(&mut ck, env);
@@ -453,7 +474,8 @@ impl<'a> Solver<'a> {
         }
     }
 
-    fn lighting_map(ck: &Checkpoint) -> CubeMap {
+    /// The checkpoint's lighting as a cube map.
+    pub fn lighting_map(ck: &Checkpoint) -> CubeMap {
         CubeMap {
             n: ck.lighting_n,
             data: ck.lighting.iter().map(|v| Vec3::from_array(*v)).collect(),
@@ -499,8 +521,9 @@ impl<'a> Solver<'a> {
             .map(|p| p.ndf().energy_angle_rad(self.params.bandwidth_energy))
             .collect();
         let a = percentile(angles, 0.1).max(1e-3);
-        // Incoming-direction lobes are about twice as wide as the NDF.
-        let needed = (std::f32::consts::FRAC_PI_2 / a).ceil() as usize;
+        // A texel edge of a / 2 (incoming-direction lobes are about twice as wide as the
+        // NDF, so this is a quarter of the lobe's 95%-energy width).
+        let needed = (std::f32::consts::PI / a).ceil() as usize;
         needed
             .next_power_of_two()
             .max(self.params.lighting_floor_n)
@@ -508,11 +531,11 @@ impl<'a> Solver<'a> {
     }
 
     /// §4.3: Algorithm 1 coarse to fine from `start` (any level).
-    fn solve_lighting(
+    pub fn solve_lighting(
         &self,
         ck: &Checkpoint,
         start: &CubeMap,
-        remove_diffuse: bool,
+        diffuse_from: Option<&CubeMap>,
         iteration: usize,
     ) -> crate::Result<(CubeMap, Vec<lighting::LevelStats>)> {
         let tr = self.traces;
@@ -529,7 +552,7 @@ impl<'a> Solver<'a> {
             .iter()
             .map(|&p| Self::material(&ck.points[p], shadow))
             .collect();
-        let prev = Lighting::new(start.resampled(start.n.next_power_of_two().max(1)));
+        let prev = diffuse_from.map(|d| Lighting::new(d.resampled(d.n.next_power_of_two().max(1))));
         let total_obs: usize = order.iter().map(|&p| tr.count_valid(p)).sum();
         let stride = total_obs.div_ceil(self.params.lighting_rows).max(1);
         let wmax = order.iter().map(|&p| weights[p]).fold(0.0f32, f32::max);
@@ -548,10 +571,9 @@ impl<'a> Solver<'a> {
                 }
                 let n = tr.normal_world(p, f);
                 let v = tr.view_world(p, f);
-                let diffuse = if remove_diffuse {
-                    rho_d * prev.irradiance(n) / std::f32::consts::PI
-                } else {
-                    Vec3::ZERO
+                let diffuse = match &prev {
+                    Some(prev) => rho_d * prev.irradiance(n) / std::f32::consts::PI,
+                    None => Vec3::ZERO,
                 };
                 obs.push(lighting::LightingObservation {
                     normal_world: n,
@@ -588,7 +610,10 @@ impl<'a> Solver<'a> {
             n *= 2;
             env = env.upsample();
         }
-        Ok((env, stats))
+        // Stored bilinearly upsampled: the kernels above integrate the bilinear
+        // interpolation of the solved texels, and so does every later evaluation.
+        let store = self.params.lighting_store_n.max(env.n);
+        Ok((env.resampled(store), stats))
     }
 
     /// Eq. 5 as mean squared residual over mean squared observation, on an evenly spaced
@@ -627,8 +652,9 @@ impl<'a> Solver<'a> {
         }
     }
 
-    /// §4.1 for every point: edges of the current lighting, then the NNLS solves.
-    fn ndf_stage(&self, ck: &mut Checkpoint, stats: &mut IterationStats) -> CubeMap {
+    /// §4.1 for every point: edges of the current lighting, then the NNLS solves. Returns
+    /// the edge map and the enhanced (blurred, shock-filtered) luminance `E_s`.
+    pub fn ndf_stage(&self, ck: &mut Checkpoint, stats: &mut IterationStats) -> (CubeMap, CubeMap) {
         let tr = self.traces;
         let nf = tr.n_frames();
         let env = Self::lighting_map(ck);
@@ -724,9 +750,18 @@ impl<'a> Solver<'a> {
                 let b = bucket_of(ps.lambda_rad);
                 let set = &edge_sets.iter().find(|(bb, _)| *bb == b)?.1;
                 let mut pairs = Vec::new();
+                let n_pairs = (0..nf.saturating_sub(1))
+                    .filter(|&f| tr.valid[tr.index(p, f)] && tr.valid[tr.index(p, f + 1)])
+                    .count();
+                let stride = n_pairs.div_ceil(self.params.ndf_pairs.max(1)).max(1);
+                let mut k = 0usize;
                 for f in 0..nf.saturating_sub(1) {
                     let (i0, i1) = (tr.index(p, f), tr.index(p, f + 1));
                     if !(tr.valid[i0] && tr.valid[i1]) {
+                        continue;
+                    }
+                    k += 1;
+                    if !(k + p).is_multiple_of(stride) {
                         continue;
                     }
                     pairs.push(ndf_fit::PairObservation {
@@ -770,14 +805,66 @@ impl<'a> Solver<'a> {
             }
         }
         stats.points_with_edges = with_edges;
-        CubeMap {
+        let edge_map = CubeMap {
             n: ng,
             data: edge_vis.iter().map(|v| Vec3::splat(*v)).collect(),
+        };
+        (edge_map, enhanced)
+    }
+
+    /// [`refine`] for every point that has an NDF: NDF and diffuse albedo jointly under
+    /// the current lighting.
+    /// `specular_lighting` is what the lobes integrate (the enhanced `E_s` of §4.1 where
+    /// [`Params::refine_sharpened`] is set); the diffuse term uses the current lighting.
+    pub fn refine_stage(&self, ck: &mut Checkpoint, specular_lighting: Option<&CubeMap>) {
+        let tr = self.traces;
+        let env_map = Self::lighting_map(ck);
+        let env = Lighting::new(env_map.clone());
+        let light = refine::RefineLighting::new(specular_lighting.unwrap_or(&env_map));
+        self.progress
+            .stage("NDF refinement", ck.points.len() as u64);
+        let cap = self.params.refine_observations.max(8);
+        let out: Vec<Option<refine::Refined>> = ck
+            .points
+            .par_iter()
+            .enumerate()
+            .map(|(p, ps)| {
+                self.progress.advance(1);
+                if !(ps.seen && ps.crossed_edge) {
+                    return None;
+                }
+                let frames: Vec<usize> = (0..tr.n_frames())
+                    .filter(|&f| tr.valid[tr.index(p, f)])
+                    .collect();
+                let stride = frames.len().div_ceil(cap).max(1);
+                let obs: Vec<refine::RefineObservation> = frames
+                    .iter()
+                    .step_by(stride)
+                    .map(|&f| {
+                        let n = tr.normal_world(p, f);
+                        refine::RefineObservation {
+                            normal_world: n,
+                            view_world: tr.view_world(p, f),
+                            observed: init::lum(tr.radiance[tr.index(p, f)]),
+                            diffuse_trace: luminance(env.irradiance(n)) / std::f32::consts::PI,
+                        }
+                    })
+                    .collect();
+                let shadow = ShadowTable::from_ndf(&ps.ndf());
+                refine::refine_point(&obs, &light, ps.lambda_rad, &shadow)
+            })
+            .collect();
+        for (ps, r) in ck.points.iter_mut().zip(out) {
+            if let Some(r) = r {
+                if let Some(ndf) = r.ndf {
+                    ps.ndf = ndf.samples;
+                }
+            }
         }
     }
 
     /// §4.2 for every point.
-    fn albedo_stage(&self, ck: &mut Checkpoint) {
+    pub fn albedo_stage(&self, ck: &mut Checkpoint) {
         let tr = self.traces;
         let env = Lighting::new(Self::lighting_map(ck));
         self.progress
@@ -827,14 +914,18 @@ impl<'a> Solver<'a> {
             ..Default::default()
         };
         let t = Instant::now();
-        let edges = self.ndf_stage(ck, &mut stats);
+        let (edges, enhanced) = self.ndf_stage(ck, &mut stats);
+        if self.params.refine {
+            let sharp = self.params.refine_sharpened.then_some(&enhanced);
+            self.refine_stage(ck, sharp);
+        }
         stats.seconds_ndf = t.elapsed().as_secs_f64();
         let t = Instant::now();
         self.albedo_stage(ck);
         stats.seconds_albedo = t.elapsed().as_secs_f64();
         let t = Instant::now();
         let start = Self::lighting_map(ck);
-        let (env, levels) = self.solve_lighting(ck, &start, true, it)?;
+        let (env, levels) = self.solve_lighting(ck, &start, Some(&start), it)?;
         self.set_lighting(ck, env);
         stats.seconds_lighting = t.elapsed().as_secs_f64();
         stats.lighting_levels = levels;
@@ -891,18 +982,12 @@ impl<'a> Solver<'a> {
         Ok(edges)
     }
 
-    /// The result maps of a checkpoint. A final albedo fit under the final lighting makes
-    /// the albedos consistent with it.
-    pub fn finish(&self, mut ck: Checkpoint, edges: CubeMap) -> Reconstruction {
-        let t = Instant::now();
-        if ck.iteration > 0 {
-            self.albedo_stage(&mut ck);
-        }
-        ck.seconds.albedo += t.elapsed().as_secs_f64();
+    /// The material maps of a checkpoint as it stands.
+    pub fn maps_of(&self, ck: &Checkpoint) -> MaterialMaps {
         let tr = self.traces;
         let layout = tr.points.layout;
         let mut maps = MaterialMaps::new(layout);
-        let weights = Self::lighting_weights(&ck);
+        let weights = Self::lighting_weights(ck);
         let wmax = weights.iter().cloned().fold(0.0f32, f32::max).max(1e-12);
         for (p, ps) in ck.points.iter().enumerate() {
             let t = tr.points.map_index[p] as usize;
@@ -915,6 +1000,18 @@ impl<'a> Solver<'a> {
             maps.valid[t] = ps.seen && ps.crossed_edge;
             maps.confidence[t] = weights[p] / wmax;
         }
+        maps
+    }
+
+    /// The result maps of a checkpoint. A final albedo fit under the final lighting makes
+    /// the albedos consistent with it.
+    pub fn finish(&self, mut ck: Checkpoint, edges: CubeMap) -> Reconstruction {
+        let t = Instant::now();
+        if ck.iteration > 0 {
+            self.albedo_stage(&mut ck);
+        }
+        ck.seconds.albedo += t.elapsed().as_secs_f64();
+        let maps = self.maps_of(&ck);
         let lighting = Self::lighting_map(&ck).resampled(self.params.lighting_max_n);
         Reconstruction {
             maps,

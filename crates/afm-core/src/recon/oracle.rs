@@ -1,0 +1,276 @@
+//! Oracle diagnostics: each stage of the reconstruction run alone, with every other unknown
+//! set to the ground truth of a synthetic capture. A stage that cannot recover its own
+//! unknowns from the truth cannot do so inside the alternation either, so this separates a
+//! stage's own error from the error it inherits (`afm validate oracle`).
+
+use super::{Checkpoint, IterationStats, PointState, Progress, Solver, CHECKPOINT_FORMAT};
+use crate::cubemap::{CubeGeometry, CubeMap};
+use crate::eval::{albedo_error, aligned_error, ndf_error, Albedo};
+use crate::result::MaterialMaps;
+
+/// One line of the oracle table.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct OracleRow {
+    /// What was solved, and what was given.
+    pub experiment: String,
+    pub metric: String,
+    pub value: f64,
+}
+
+/// A checkpoint holding the truth: materials per point from `truth` (indexed through the
+/// traces' point map) and `lighting`.
+pub fn truth_checkpoint(solver: &Solver, truth: &MaterialMaps, lighting: &CubeMap) -> Checkpoint {
+    let tr = solver.traces;
+    let points: Vec<PointState> = (0..tr.n_points())
+        .map(|p| {
+            let t = tr.points.map_index[p] as usize;
+            let seen = tr.count_valid(p) >= solver.params.min_observations;
+            PointState {
+                ndf: truth.ndf[t],
+                lambda_rad: truth.ndf_lambda_rad[t],
+                rho_d: truth.diffuse_albedo[t],
+                rho_s: truth.specular_albedo[t],
+                seen,
+                crossed_edge: seen,
+                edge_strength: if seen { 1.0 } else { 0.0 },
+            }
+        })
+        .collect();
+    Checkpoint {
+        format: CHECKPOINT_FORMAT.into(),
+        params: solver.params.clone(),
+        input_signature: super::input_signature(tr),
+        iteration: 1,
+        tau_r_fraction: solver.params.tau_r_fraction,
+        lighting_n: lighting.n,
+        lighting: lighting.data.iter().map(|v| v.to_array()).collect(),
+        points,
+        history: vec![IterationStats::default()],
+        seconds: Default::default(),
+        converged: false,
+    }
+}
+
+/// Scale-aligned relative error of a lighting against the truth, compared on a common
+/// `n = 32` cube map texel by texel, weighted by solid angle.
+pub fn lighting_error(truth: &CubeMap, result: &CubeMap) -> Option<f64> {
+    let n = 32;
+    let (t, r) = (truth.resampled(n), result.resampled(n));
+    let geo = CubeGeometry::new(n);
+    let w: Vec<f32> = geo.solid_angle_sr.iter().map(|s| s.sqrt()).collect();
+    aligned_error((0..geo.len()).map(|k| (t.data[k] * w[k], r.data[k] * w[k]))).map(|e| e.error)
+}
+
+/// Errors of result maps against the truth, overall and per distinct truth material.
+pub fn push_material_errors(
+    rows: &mut Vec<OracleRow>,
+    exp: &str,
+    truth: &MaterialMaps,
+    maps: &MaterialMaps,
+) {
+    let mut put = |metric: &str, v: Option<f64>| {
+        if let Some(v) = v {
+            rows.push(OracleRow {
+                experiment: exp.into(),
+                metric: metric.into(),
+                value: v,
+            });
+        }
+    };
+    put(
+        "diffuse albedo error",
+        albedo_error(truth, maps, Albedo::Diffuse)
+            .ok()
+            .flatten()
+            .map(|e| e.error),
+    );
+    put(
+        "specular albedo error",
+        albedo_error(truth, maps, Albedo::Specular)
+            .ok()
+            .flatten()
+            .map(|e| e.error),
+    );
+    put("NDF error", ndf_error(truth, maps).ok().flatten());
+    // Per distinct truth material (patchworks have a few): median ratios result / truth.
+    let mut groups: Vec<([f32; 3], [f32; 3], f32, Vec<usize>)> = Vec::new();
+    for t in 0..truth.len() {
+        if !(truth.valid[t] && maps.valid[t]) {
+            continue;
+        }
+        let key = (
+            truth.diffuse_albedo[t],
+            truth.specular_albedo[t],
+            truth.ndf[t][0],
+        );
+        let found = groups
+            .iter()
+            .position(|g| g.0 == key.0 && g.1 == key.1 && g.2 == key.2);
+        match found {
+            Some(i) => groups[i].3.push(t),
+            None if groups.len() < 8 => groups.push((key.0, key.1, key.2, vec![t])),
+            None => {}
+        }
+    }
+    for (gi, g) in groups.iter().enumerate() {
+        let med = |f: &dyn Fn(usize) -> f32| -> f64 {
+            let mut v: Vec<f32> =
+                g.3.iter()
+                    .map(|&t| f(t))
+                    .filter(|x| x.is_finite())
+                    .collect();
+            v.sort_by(|a, b| a.total_cmp(b));
+            v.get(v.len() / 2).copied().unwrap_or(f32::NAN) as f64
+        };
+        let lum = |c: [f32; 3]| 0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2];
+        put(
+            &format!("material {gi} ({} pts) rho_d ratio", g.3.len()),
+            Some(med(&|t| {
+                lum(maps.diffuse_albedo[t]) / lum(truth.diffuse_albedo[t])
+            })),
+        );
+        if lum(g.1) > 0.0 {
+            put(
+                &format!("material {gi} rho_s ratio"),
+                Some(med(&|t| {
+                    lum(maps.specular_albedo[t]) / lum(truth.specular_albedo[t])
+                })),
+            );
+            put(
+                &format!("material {gi} NDF 95% angle ratio"),
+                Some(med(&|t| {
+                    let a = crate::relight::point_ndf(maps, t).map(|n| n.energy_angle_rad(0.95));
+                    let b = crate::relight::point_ndf(truth, t).map(|n| n.energy_angle_rad(0.95));
+                    match (a, b) {
+                        (Some(a), Some(b)) => a / b,
+                        _ => f32::NAN,
+                    }
+                })),
+            );
+        } else {
+            put(
+                &format!("material {gi} rho_s (truth 0)"),
+                Some(med(&|t| lum(maps.specular_albedo[t]))),
+            );
+        }
+    }
+    let valid = maps.valid.iter().filter(|v| **v).count() as f64;
+    put("valid points", Some(valid));
+}
+
+/// Runs the oracle experiments and returns the table.
+pub fn run(
+    solver: &Solver,
+    truth: &MaterialMaps,
+    truth_lighting: &CubeMap,
+    only: &[&str],
+    progress: &dyn Progress,
+) -> crate::Result<(Vec<OracleRow>, Option<MaterialMaps>)> {
+    let mut given_lighting = None;
+    let on = |name: &str| only.is_empty() || only.contains(&name);
+    let mut rows = Vec::new();
+    let row = |rows: &mut Vec<OracleRow>, e: &str, m: &str, v: f64| {
+        rows.push(OracleRow {
+            experiment: e.into(),
+            metric: m.into(),
+            value: v,
+        })
+    };
+    let truth_ck = truth_checkpoint(solver, truth, truth_lighting);
+
+    // 1. The forward model at the truth.
+    let e = "truth (forward model)";
+    row(&mut rows, e, "objective", solver.objective(&truth_ck));
+
+    if on("albedo") {
+        // 2. Albedos given the true NDFs and lighting.
+        progress.message("oracle: albedo | true NDF, true lighting");
+        let mut ck = truth_ck.clone();
+        for p in &mut ck.points {
+            p.rho_d = [0.0; 3];
+            p.rho_s = [1.0; 3];
+        }
+        solver.albedo_stage(&mut ck);
+        let e = "albedo | true NDF + lighting";
+        push_material_errors(&mut rows, e, truth, &solver.maps_of(&ck));
+        row(&mut rows, e, "objective", solver.objective(&ck));
+    }
+    if on("ndf") {
+        // 3. NDFs given the true lighting (and the true footprint), then the albedos.
+        progress.message("oracle: NDF | true lighting");
+        let mut ck = truth_ck.clone();
+        let mut stats = IterationStats::default();
+        let (_, enhanced) = solver.ndf_stage(&mut ck, &mut stats);
+        let e = "NDF | true lighting + lambda";
+        row(&mut rows, e, "edge texels", stats.edge_texels as f64);
+        row(
+            &mut rows,
+            e,
+            "points with edges",
+            stats.points_with_edges as f64,
+        );
+        push_material_errors(&mut rows, e, truth, &solver.maps_of(&ck));
+        solver.refine_stage(&mut ck, solver.params.refine_sharpened.then_some(&enhanced));
+        let e = "NDF + refine | true lighting";
+        push_material_errors(&mut rows, e, truth, &solver.maps_of(&ck));
+        solver.albedo_stage(&mut ck);
+        let e = "NDF + refine + albedo | true lighting";
+        given_lighting = Some(solver.maps_of(&ck));
+        push_material_errors(&mut rows, e, truth, &solver.maps_of(&ck));
+        row(&mut rows, e, "objective", solver.objective(&ck));
+    }
+    if on("lighting") {
+        // 4. The lighting given the true materials, from a constant start.
+        progress.message("oracle: lighting | true materials");
+        let geo = CubeGeometry::new(truth_lighting.n);
+        let mean = truth_lighting.integral(&geo) / (4.0 * std::f32::consts::PI);
+        let mut start = CubeMap::new(solver.params.lighting_min_n);
+        for v in &mut start.data {
+            *v = mean;
+        }
+        let (env, _levels) = solver.solve_lighting(&truth_ck, &start, Some(truth_lighting), 1)?;
+        let e = "lighting | true materials (flat start)";
+        row(
+            &mut rows,
+            e,
+            "lighting error",
+            lighting_error(truth_lighting, &env).unwrap_or(f64::NAN),
+        );
+        row(
+            &mut rows,
+            e,
+            "finest level solved",
+            _levels.last().map(|l| l.n as f64).unwrap_or(0.0),
+        );
+        let mut ck = truth_ck.clone();
+        ck.lighting_n = env.n;
+        ck.lighting = env.data.iter().map(|v| v.to_array()).collect();
+        row(&mut rows, e, "objective", solver.objective(&ck));
+        let solved_n = _levels.last().map(|l| l.n).unwrap_or(env.n);
+        let coarse = truth_lighting
+            .resampled(solved_n)
+            .resampled(truth_lighting.n);
+        row(
+            &mut rows,
+            e,
+            "truth at that level: lighting error",
+            lighting_error(truth_lighting, &coarse).unwrap_or(f64::NAN),
+        );
+    }
+    if on("init") {
+        // 5. The initialisation alone.
+        progress.message("oracle: initialisation");
+        let ck = solver.initialise()?;
+        let e = "initialisation";
+        push_material_errors(&mut rows, e, truth, &solver.maps_of(&ck));
+        let env = Solver::lighting_map(&ck);
+        row(
+            &mut rows,
+            e,
+            "lighting error",
+            lighting_error(truth_lighting, &env).unwrap_or(f64::NAN),
+        );
+        row(&mut rows, e, "objective", solver.objective(&ck));
+    }
+    Ok((rows, given_lighting))
+}
