@@ -82,31 +82,6 @@ pub fn write_lighting_png(path: &Path, env: &CubeMap, width: usize) -> anyhow::R
     Ok(())
 }
 
-/// Groups of points that share one truth material (at most 8 groups).
-fn material_groups(truth: &MaterialMaps) -> Vec<Vec<usize>> {
-    let mut keys: Vec<([f32; 3], [f32; 3], f32)> = Vec::new();
-    let mut groups: Vec<Vec<usize>> = Vec::new();
-    for t in 0..truth.len() {
-        if !truth.valid[t] {
-            continue;
-        }
-        let key = (
-            truth.diffuse_albedo[t],
-            truth.specular_albedo[t],
-            truth.ndf[t][0],
-        );
-        match keys.iter().position(|k| *k == key) {
-            Some(i) => groups[i].push(t),
-            None if keys.len() < 8 => {
-                keys.push(key);
-                groups.push(vec![t]);
-            }
-            None => {}
-        }
-    }
-    groups
-}
-
 /// One panel per truth material: the truth NDF (white) and the mean recovered NDF over
 /// the material's valid points (orange), `D(theta_h)` against `theta_h` up to the truth's
 /// 99% energy angle (at least 0.2 rad). Materials without a specular lobe are skipped.
@@ -116,7 +91,7 @@ pub fn write_ndf_plots(
     result: &MaterialMaps,
 ) -> anyhow::Result<usize> {
     let (pw, ph) = (240usize, 160usize);
-    let groups: Vec<Vec<usize>> = material_groups(truth)
+    let groups: Vec<Vec<usize>> = afm_core::recon::oracle::material_groups(truth, None)
         .into_iter()
         .filter(|g| truth.specular_albedo[g[0]] != [0.0; 3])
         .collect();

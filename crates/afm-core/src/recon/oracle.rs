@@ -61,6 +61,33 @@ pub fn lighting_error(truth: &CubeMap, result: &CubeMap) -> Option<f64> {
     aligned_error((0..geo.len()).map(|k| (t.data[k] * w[k], r.data[k] * w[k]))).map(|e| e.error)
 }
 
+/// The points of each distinct truth material (at most 8 materials; patchworks have a
+/// few), counting only points valid in the truth and, if given, in `result`.
+pub fn material_groups(truth: &MaterialMaps, result: Option<&MaterialMaps>) -> Vec<Vec<usize>> {
+    type Key = ([f32; 3], [f32; 3], f32);
+    let mut keys: Vec<Key> = Vec::new();
+    let mut groups: Vec<Vec<usize>> = Vec::new();
+    for t in 0..truth.len() {
+        if !truth.valid[t] || result.is_some_and(|r| !r.valid[t]) {
+            continue;
+        }
+        let key = (
+            truth.diffuse_albedo[t],
+            truth.specular_albedo[t],
+            truth.ndf[t][0],
+        );
+        match keys.iter().position(|k| *k == key) {
+            Some(i) => groups[i].push(t),
+            None if keys.len() < 8 => {
+                keys.push(key);
+                groups.push(vec![t]);
+            }
+            None => {}
+        }
+    }
+    groups
+}
+
 /// Errors of result maps against the truth, overall and per distinct truth material.
 pub fn push_material_errors(
     rows: &mut Vec<OracleRow>,
@@ -93,29 +120,11 @@ pub fn push_material_errors(
     );
     put("NDF error", ndf_error(truth, maps).ok().flatten());
     // Per distinct truth material (patchworks have a few): median ratios result / truth.
-    let mut groups: Vec<([f32; 3], [f32; 3], f32, Vec<usize>)> = Vec::new();
-    for t in 0..truth.len() {
-        if !(truth.valid[t] && maps.valid[t]) {
-            continue;
-        }
-        let key = (
-            truth.diffuse_albedo[t],
-            truth.specular_albedo[t],
-            truth.ndf[t][0],
-        );
-        let found = groups
-            .iter()
-            .position(|g| g.0 == key.0 && g.1 == key.1 && g.2 == key.2);
-        match found {
-            Some(i) => groups[i].3.push(t),
-            None if groups.len() < 8 => groups.push((key.0, key.1, key.2, vec![t])),
-            None => {}
-        }
-    }
+    let groups = material_groups(truth, Some(maps));
     for (gi, g) in groups.iter().enumerate() {
         let med = |f: &dyn Fn(usize) -> f32| -> f64 {
             let mut v: Vec<f32> =
-                g.3.iter()
+                g.iter()
                     .map(|&t| f(t))
                     .filter(|x| x.is_finite())
                     .collect();
@@ -124,12 +133,12 @@ pub fn push_material_errors(
         };
         let lum = |c: [f32; 3]| 0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2];
         put(
-            &format!("material {gi} ({} pts) rho_d ratio", g.3.len()),
+            &format!("material {gi} ({} pts) rho_d ratio", g.len()),
             Some(med(&|t| {
                 lum(maps.diffuse_albedo[t]) / lum(truth.diffuse_albedo[t])
             })),
         );
-        if lum(g.1) > 0.0 {
+        if lum(truth.specular_albedo[g[0]]) > 0.0 {
             put(
                 &format!("material {gi} rho_s ratio"),
                 Some(med(&|t| {
