@@ -99,6 +99,20 @@ pub enum Error {
     /// An argument that cannot be used.
     #[error("{0}")]
     Invalid(String),
+    /// A named input file (image, video, intrinsics, correspondences, stage log) whose
+    /// contents cannot be used: the board not found in a calibration image, a bad key, ...
+    #[error("{}: {what}", path.display())]
+    Input { path: PathBuf, what: String },
+    /// An external program (ffmpeg, ffprobe) missing or failing.
+    #[error("{program}: {what}")]
+    Program { program: String, what: String },
+    /// A computation that cannot proceed with the data given (too few views, degenerate
+    /// geometry, tracking lost at a frame).
+    #[error("{0}")]
+    Solve(String),
+    /// An error of afm-core (capture, mesh and image files).
+    #[error(transparent)]
+    Core(#[from] afm_core::Error),
 }
 
 /// Result alias used throughout afm-capture.
@@ -113,6 +127,14 @@ impl Error {
         }
     }
 
+    /// An [`Error::Input`] on `path`.
+    pub fn input(path: impl AsRef<std::path::Path>, what: impl Into<String>) -> Self {
+        Error::Input {
+            path: path.as_ref().to_path_buf(),
+            what: what.into(),
+        }
+    }
+
     /// True for errors after which the stage's pose cannot be trusted (everything that
     /// happened on the wire, as opposed to a refused argument checked before sending).
     pub fn loses_pose(&self) -> bool {
@@ -124,6 +146,10 @@ impl Error {
                 | Error::Resume(_)
                 | Error::File { .. }
                 | Error::Invalid(_)
+                | Error::Input { .. }
+                | Error::Program { .. }
+                | Error::Solve(_)
+                | Error::Core(_)
         )
     }
 }

@@ -15,10 +15,12 @@
 //! ([`emulator`], also available to the CLI with the `emulators` feature).
 
 pub mod acquire;
+pub mod calibrate;
 #[cfg(any(test, feature = "emulators"))]
 pub mod emulator;
 pub mod error;
 pub mod grbl;
+pub mod linalg;
 mod link;
 pub mod plan;
 pub mod ptu;
