@@ -27,6 +27,7 @@ pub mod ptu;
 pub mod sim;
 pub mod spec;
 pub mod stage;
+pub mod video;
 
 pub use acquire::{step_and_shoot, FrameRecord, ShootOptions, Summary};
 pub use error::{Error, Result};
