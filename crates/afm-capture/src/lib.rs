@@ -24,6 +24,7 @@ pub mod linalg;
 mod link;
 pub mod plan;
 pub mod ptu;
+pub mod register;
 pub mod sim;
 pub mod spec;
 pub mod stage;
