@@ -647,6 +647,9 @@ pub struct RegisterOptions {
     pub erode_px: u32,
     /// Smallest distance between corners, pixels.
     pub min_distance_px: f64,
+    /// Smallest cosine between a point's normal and its view direction: grazing points
+    /// track worst (foreshortening changes fastest there) and bias the pose most.
+    pub min_cos: f64,
     /// Seed of the RANSAC sampling.
     pub seed: u64,
 }
@@ -663,6 +666,7 @@ impl Default for RegisterOptions {
             fb_px: 0.5,
             erode_px: 9,
             min_distance_px: 5.0,
+            min_cos: 0.7,
             seed: 7,
         }
     }
@@ -746,6 +750,8 @@ fn ray_triangle(o: DVec3, d: DVec3, a: DVec3, b: DVec3, c: DVec3) -> Option<(f64
 
 struct Scene<'a> {
     k: Pinhole,
+    /// Smallest cosine between a tracked point's normal and its view direction.
+    min_cos: f64,
     mesh: &'a Mesh,
     cam_from_world: DMat4,
 }
@@ -821,7 +827,7 @@ impl Scene<'_> {
     fn visible(&self, pose: &Pose, t: &Track, gbuf: &afm_core::raster::GBuffer) -> bool {
         let pc = pose.apply(t.object);
         let n = pose.r * t.normal;
-        if n.dot(-pc.normalize()) < 0.25 {
+        if n.dot(-pc.normalize()) < self.min_cos {
             return false;
         }
         let Some(px) = self.k.project(pc) else {
@@ -918,6 +924,7 @@ pub fn register_sequence(
     let k = Pinhole::of(camera)?;
     let scene = Scene {
         k,
+        min_cos: opts.min_cos,
         mesh,
         cam_from_world: camera.camera_to_world.as_dmat4().inverse(),
     };
@@ -1464,5 +1471,104 @@ mod tests {
         )
         .unwrap();
         assert_eq!(load_pose(&q).unwrap().w_axis.x, 5.0);
+    }
+}
+#[cfg(test)]
+mod debug_tests {
+    use super::*;
+    #[test]
+    #[ignore]
+    fn debug_window() {
+        let n: usize = std::env::var("DBG_N")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(130);
+        let from: usize = std::env::var("DBG_FROM")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(90);
+        let (cam, mesh, imgs, truth) = synthetic_textured_sequence(256, 360, n, 0.01, 11).unwrap();
+        let reg = register_sequence(
+            &cam,
+            &mesh,
+            imgs.len(),
+            truth[0],
+            &RegisterOptions::default(),
+            |i| Ok(imgs[i].clone()),
+            |_| {},
+        )
+        .unwrap();
+        let errs = rotation_errors(&reg.poses, &truth);
+        for (r, e) in reg.reports.iter().zip(&errs).skip(from) {
+            eprintln!(
+                "{} tracked {} inl {} rms {:.3} add {} step {:.3} err {:.3}",
+                r.frame, r.tracked, r.inliers, r.rms_px, r.added, r.step_deg, e
+            );
+        }
+    }
+}
+#[cfg(test)]
+mod debug_tests2 {
+    use super::*;
+    #[test]
+    #[ignore]
+    fn debug_track_bias() {
+        let (cam, mesh, imgs, truth) = synthetic_textured_sequence(256, 360, 31, 0.01, 11).unwrap();
+        let k = Pinhole::of(&cam).unwrap();
+        let scene = Scene {
+            k,
+            min_cos: 0.5,
+            mesh: &mesh,
+            cam_from_world: cam.camera_to_world.as_dmat4().inverse(),
+        };
+        let pose = |i: usize| Pose::from_mat4(scene.cam_from_world * truth[i].as_dmat4());
+        let gbuf = rasterize(&mesh, truth[0], &cam, 1);
+        let mask = scene.object_mask(&gbuf, 9);
+        let corners = shi_tomasi(
+            &imgs[0],
+            150,
+            0.01,
+            5.0,
+            |x, y| mask[(y * 256 + x) as usize],
+            &[],
+        );
+        let mut tracks = scene.lift(&pose(0), &corners, &gbuf, 0);
+        let ref0 = Pyramid::new(&imgs[0], 3).levels[0].clone();
+        let mut pyr = Pyramid::new(&imgs[0], 3);
+        for f in 1..31 {
+            let next = Pyramid::new(&imgs[f], 3);
+            let (mut sum, mut sum_abs, mut n) = (DVec2::ZERO, 0.0, 0);
+            let mut keep = Vec::new();
+            for t in &tracks {
+                let want = k.project(pose(f).apply(t.object)).unwrap();
+                let guess = want - t.px;
+                let Some(q) = track_lk(&pyr, &next, t.px, guess, 7) else {
+                    continue;
+                };
+                let q2 = if f > 1 {
+                    affine_refine(&ref0, &next.levels[0], t.ref_px, q - t.ref_px, 7)
+                        .map(|d| t.ref_px + d)
+                } else {
+                    Some(q)
+                };
+                let Some(q2) = q2 else { continue };
+                let mask_ok = scene.visible(&pose(f), t, &rasterize(&mesh, truth[f], &cam, 1));
+                if !mask_ok {
+                    continue;
+                }
+                let e = q2 - want;
+                sum += e;
+                sum_abs += e.length();
+                n += 1;
+                keep.push(Track { px: q2, ..*t });
+            }
+            eprintln!(
+                "frame {f}: n {n} mean err {:?} mean |err| {:.3}",
+                sum / n as f64,
+                sum_abs / n as f64
+            );
+            tracks = keep;
+            pyr = next;
+        }
     }
 }

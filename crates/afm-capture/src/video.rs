@@ -70,7 +70,10 @@ impl Transfer {
     fn describe(&self) -> Value {
         match *self {
             Transfer::Srgb => json!("srgb"),
-            Transfer::Gamma(g) => json!({"gamma": g}),
+            // Through the shortest decimal form, so 2.2 is written as 2.2.
+            Transfer::Gamma(g) => {
+                json!({"gamma": g.to_string().parse::<f64>().unwrap_or(g as f64)})
+            }
             Transfer::Linear => json!("linear"),
         }
     }

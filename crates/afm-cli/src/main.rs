@@ -31,6 +31,16 @@ enum Command {
     Bench(cmd::bench::BenchArgs),
     /// Recover diffuse/specular albedo, NDF and lighting from a capture (the paper's §4).
     Reconstruct(cmd::reconstruct::ReconstructArgs),
+    /// Drive a rotation stage: status, home, move (bring-up).
+    Stage(cmd::capture::StageArgs),
+    /// Step-and-shoot capture with a rotation stage and a camera command (resumable).
+    Capture(cmd::capture::CaptureArgs),
+    /// Import a video (via ffmpeg) as a capture folder: timestamps, crop, linearise, undistort.
+    ImportVideo(cmd::capture::ImportVideoArgs),
+    /// Calibrate a camera from checkerboard photos (Zhang's method, radial distortion).
+    Calibrate(cmd::capture::CalibrateArgs),
+    /// Register the mesh to every frame of a capture (PnP, then Lucas-Kanade tracking).
+    Register(cmd::capture::RegisterArgs),
     /// The embedded default job: synthesise a patchwork sphere, reconstruct it, score it.
     Demo(DemoArgs),
 }
@@ -141,6 +151,11 @@ fn dispatch(c: Command) -> anyhow::Result<()> {
         Command::Info(a) => cmd::info::run(a),
         Command::Bench(a) => cmd::bench::run(a),
         Command::Reconstruct(a) => cmd::reconstruct::run(a),
+        Command::Stage(a) => cmd::capture::stage(a),
+        Command::Capture(a) => cmd::capture::capture(a),
+        Command::ImportVideo(a) => cmd::capture::import(a),
+        Command::Calibrate(a) => cmd::capture::calibrate(a),
+        Command::Register(a) => cmd::capture::register(a),
         Command::Demo(a) => demo(a),
     }
 }

@@ -408,3 +408,194 @@ fn bench_quick_prints_the_table() {
     );
     assert!(stdout.contains("rayon threads"), "{stdout}");
 }
+
+#[test]
+fn stage_sim_status_and_move() {
+    let out = ok(&["stage", "sim", "status"]);
+    assert!(
+        out.contains("port: sim") && out.contains("angles:"),
+        "{out}"
+    );
+    let out = ok(&["stage", "sim", "move", "10", "-5"]);
+    // The stage reports where it stopped (whole steps of its resolution), not the command.
+    let nums: Vec<f64> = out
+        .split(|c: char| !(c.is_ascii_digit() || c == '.' || c == '-'))
+        .filter_map(|w| w.parse().ok())
+        .collect();
+    assert!(
+        nums.len() == 2 && (nums[0] - 10.0).abs() < 0.1 && (nums[1] + 5.0).abs() < 0.1,
+        "{out}"
+    );
+    let err = fails(&["stage", "nonsense:/dev/x", "status"]);
+    assert!(err.contains("nonsense"), "{err}");
+}
+
+#[test]
+fn calibrate_rendered_boards_recovers_the_focal_length() {
+    use afm_capture::calibrate::{render_board, Board, Intrinsics};
+    use afm_capture::linalg::rotation_from_vector;
+    use glam::DVec3;
+    let dir = tempfile::tempdir().unwrap();
+    let imgs = dir.path().join("boards");
+    std::fs::create_dir_all(&imgs).unwrap();
+    let board = Board::parse("7x5", 0.03).unwrap();
+    let truth = Intrinsics {
+        w: 320,
+        h: 240,
+        fl_x: 300.0,
+        fl_y: 300.0,
+        cx: 161.0,
+        cy: 119.0,
+        k1: -0.05,
+        k2: 0.0,
+    };
+    let centre = DVec3::new(3.0 * 0.03, 2.0 * 0.03, 0.0);
+    for (i, rv) in [
+        DVec3::new(0.0, 0.0, 0.1),
+        DVec3::new(0.5, 0.0, 0.0),
+        DVec3::new(0.0, -0.5, 0.0),
+        DVec3::new(0.35, 0.35, -0.2),
+        DVec3::new(-0.4, 0.3, 0.1),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let r = rotation_from_vector(*rv);
+        let t = DVec3::new(0.0, 0.0, 0.3 + 0.02 * i as f64) - r * centre;
+        render_board(&board, &truth, r, t, 3, 0.01, i as u64)
+            .save_png(&imgs.join(format!("b{i}.png")))
+            .unwrap();
+    }
+    let out_json = dir.path().join("intrinsics.json");
+    let s = |p: &Path| p.to_string_lossy().into_owned();
+    let out = ok(&[
+        "calibrate",
+        "--images",
+        &s(&imgs),
+        "--board",
+        "7x5",
+        "--square",
+        "0.03",
+        "--out",
+        &s(&out_json),
+    ]);
+    assert!(out.contains("5 views"), "{out}");
+    let got = Intrinsics::load(&out_json).unwrap();
+    assert!(
+        (got.fl_x - 300.0).abs() < 3.0 && (got.fl_y - 300.0).abs() < 3.0,
+        "{got:?}"
+    );
+    // A photo without the board is an error naming it.
+    std::fs::write(
+        imgs.join("zz_blank.png"),
+        std::fs::read(imgs.join("b0.png")).unwrap(),
+    )
+    .unwrap();
+    afm_capture::calibrate::GrayImage::new(320, 240, 0.5)
+        .save_png(&imgs.join("zz_blank.png"))
+        .unwrap();
+    let err = fails(&[
+        "calibrate",
+        "--images",
+        &s(&imgs),
+        "--board",
+        "7x5",
+        "--square",
+        "0.03",
+        "--out",
+        &s(&out_json),
+    ]);
+    assert!(
+        err.contains("zz_blank.png") && err.contains("not found"),
+        "{err}"
+    );
+}
+
+#[test]
+fn import_video_writes_a_capture_with_placeholder_poses() {
+    let dir = tempfile::tempdir().unwrap();
+    let video = dir.path().join("test.mp4");
+    let st = Command::new("ffmpeg")
+        .args([
+            "-v",
+            "error",
+            "-f",
+            "lavfi",
+            "-i",
+            "testsrc=size=64x48:rate=10",
+            "-frames:v",
+            "8",
+        ])
+        .args(["-c:v", "libx264", "-pix_fmt", "yuv444p"])
+        .arg(&video)
+        .status()
+        .expect("ffmpeg must be installed (apt-get install ffmpeg)");
+    assert!(st.success());
+    let intr = dir.path().join("intrinsics.json");
+    afm_capture::calibrate::Intrinsics {
+        w: 64,
+        h: 48,
+        fl_x: 60.0,
+        fl_y: 60.0,
+        cx: 32.0,
+        cy: 24.0,
+        k1: -0.1,
+        k2: 0.0,
+    }
+    .save(&intr, None, None)
+    .unwrap();
+    let mesh = dir.path().join("m.obj");
+    afm_core::mesh::Mesh::uv_sphere(1.0, 6, 12)
+        .write_obj(&mesh)
+        .unwrap();
+    let out = dir.path().join("cap");
+    let s = |p: &Path| p.to_string_lossy().into_owned();
+    ok(&[
+        "import-video",
+        &s(&video),
+        "--mesh",
+        &s(&mesh),
+        "--camera",
+        &s(&intr),
+        "--out",
+        &s(&out),
+        "--every",
+        "2",
+        "--crop",
+        "8,4,48,40",
+        "--gamma",
+        "2.2",
+    ]);
+    let cap = afm_core::capture::Capture::load(&out).unwrap();
+    assert_eq!(cap.frames.len(), 4);
+    assert_eq!((cap.camera.width, cap.camera.height), (48, 40));
+    assert!((cap.frames[1].time_s.unwrap() - 0.2).abs() < 1e-6);
+    let v: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("capture.json")).unwrap()).unwrap();
+    assert_eq!(v["stage"]["pose_source"]["poses"], "placeholder");
+    assert_eq!(v["stage"]["transfer"]["gamma"], 2.2);
+    // Intrinsics of another size are refused, naming the video.
+    afm_capture::calibrate::Intrinsics {
+        w: 640,
+        h: 480,
+        fl_x: 600.0,
+        fl_y: 600.0,
+        cx: 320.0,
+        cy: 240.0,
+        k1: 0.0,
+        k2: 0.0,
+    }
+    .save(&intr, None, None)
+    .unwrap();
+    let err = fails(&[
+        "import-video",
+        &s(&video),
+        "--mesh",
+        &s(&mesh),
+        "--camera",
+        &s(&intr),
+        "--out",
+        &s(&out),
+    ]);
+    assert!(err.contains("test.mp4") && err.contains("640x480"), "{err}");
+}

@@ -2,6 +2,7 @@
 //! choice, progress bars, stage timing and small argument parsers.
 
 pub mod bench;
+pub mod capture;
 pub mod eval;
 pub mod info;
 pub mod reconstruct;
