@@ -499,7 +499,7 @@ pub fn register(a: RegisterArgs) -> anyhow::Result<()> {
         ..Default::default()
     };
     let bar = progress(n, "track");
-    let reg = register_capture(&dir, &first, &opts, |i| bar.set_position(i as u64 + 1))?;
+    let reg = register_capture(&dir, &first, &opts, |i, _| bar.set_position(i as u64 + 1))?;
     bar.finish_and_clear();
     let s = reg.summary_json();
     println!(
