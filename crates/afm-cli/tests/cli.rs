@@ -599,3 +599,53 @@ fn import_video_writes_a_capture_with_placeholder_poses() {
     ]);
     assert!(err.contains("test.mp4") && err.contains("640x480"), "{err}");
 }
+
+#[test]
+fn capture_step_and_shoot_on_the_sim_stage_resumes_without_duplicates() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("cap");
+    let s = |p: &Path| p.to_string_lossy().into_owned();
+    let args = [
+        "capture",
+        "--stage",
+        "sim",
+        "--plan",
+        "axes=2,frames=6",
+        "--camera-cmd",
+        "touch {path}",
+        "--out",
+    ];
+    let mut a: Vec<&str> = args.to_vec();
+    let o = s(&out);
+    a.push(&o);
+    ok(&a);
+    let log = std::fs::read_to_string(out.join("frames.jsonl")).unwrap();
+    assert_eq!(log.lines().count(), 6);
+    assert!(out.join("frames/00005.jpg").exists());
+    // Without --resume an existing capture is refused; with it nothing is shot twice.
+    let err = fails(&a);
+    assert!(err.contains("--resume"), "{err}");
+    a.push("--resume");
+    ok(&a);
+    assert_eq!(
+        std::fs::read_to_string(out.join("frames.jsonl"))
+            .unwrap()
+            .lines()
+            .count(),
+        6
+    );
+    // A failing camera command names the frame.
+    let out2 = s(&dir.path().join("cap2"));
+    let err = fails(&[
+        "capture",
+        "--stage",
+        "sim",
+        "--plan",
+        "axes=1,frames=3",
+        "--camera-cmd",
+        "false",
+        "--out",
+        &out2,
+    ]);
+    assert!(err.contains("frame 0"), "{err}");
+}

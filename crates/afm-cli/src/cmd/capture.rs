@@ -148,18 +148,26 @@ fn parse_plan(
         bail!("--plan {s:?}: need axes >= 1 and at least one frame per axis");
     }
     let limits = st.limits();
-    let plan = if axes == 1 || limits.tilt_deg.is_none() {
-        let step = 360.0 / frames as f64;
-        afm_capture::plan::turntable(0.0, 360.0 - step, frames)?
-    } else {
-        let (tmin, tmax) = limits.tilt_deg.expect("tilt");
-        let (lo, hi) = ((-tilt).max(tmin), tilt.min(tmax));
-        let tilts: Vec<f64> = (0..axes)
-            .map(|i| lo + (hi - lo) * i as f64 / (axes - 1) as f64)
-            .collect();
-        let (pmin, pmax) = limits.pan_deg;
-        let (p0, p1) = (pmin.max(-180.0), pmax.min(180.0));
-        afm_capture::plan::pan_tilt_sweeps(&tilts, p0, p1, frames / axes)?
+    let plan = match limits.tilt_deg {
+        Some((tmin, tmax)) if axes > 1 => {
+            let (lo, hi) = ((-tilt).max(tmin), tilt.min(tmax));
+            let tilts: Vec<f64> = (0..axes)
+                .map(|i| lo + (hi - lo) * i as f64 / (axes - 1) as f64)
+                .collect();
+            let (pmin, pmax) = limits.pan_deg;
+            let (p0, p1) = (pmin.max(-180.0), pmax.min(180.0));
+            afm_capture::plan::pan_tilt_sweeps(&tilts, p0, p1, frames / axes)?
+        }
+        _ => {
+            // A full turn where the stage turns freely, else a sweep over its travel.
+            let (pmin, pmax) = limits.pan_deg;
+            if pmax - pmin >= 360.0 {
+                let step = 360.0 / frames as f64;
+                afm_capture::plan::turntable(0.0, 360.0 - step, frames)?
+            } else {
+                afm_capture::plan::turntable(pmin, pmax, frames)?
+            }
+        }
     };
     Ok(plan)
 }
