@@ -15,6 +15,10 @@
 //! * **Report**: per frame the tracked and inlier counts, RMS reprojection error and
 //!   re-detections ([`FrameReport`]); the poses are written as `object_to_world`.
 //!
+//! Accuracy (synthetic textured sphere, 256x256, 1% noise, 2°/frame): 0.18° mean over 40
+//! frames; over a 360-frame 2-axis turn it drifts past ~120 frames and can lose track (see
+//! the ignored `registration_360_frames_two_axes_table` test and ARCHITECTURE.md).
+//!
 //! Correspondence file (`afm-correspondences/1`), pixels with centres at `x + 0.5`, object
 //! points in the mesh's object space:
 //!
@@ -1519,6 +1523,81 @@ mod tests {
             first_half < 0.5,
             "mean error over frames 0..90: {first_half}"
         );
+    }
+
+    #[test]
+    fn register_capture_from_correspondences_writes_the_poses() {
+        let (cam, mesh, imgs, truth) = synthetic_textured_sequence(192, 360, 16, 0.01, 2).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        mesh.write_obj(&dir.path().join("mesh.obj")).unwrap();
+        let mut frames = Vec::new();
+        for (i, g) in imgs.iter().enumerate() {
+            let path = format!("frames/{i:05}.exr");
+            let data = g
+                .data
+                .iter()
+                .map(|v| [afm_core::io::srgb_decode(*v); 3])
+                .collect();
+            let img = afm_core::io::RgbImage {
+                width: g.width,
+                height: g.height,
+                data,
+            };
+            afm_core::io::write_exr_rgb(&dir.path().join(&path), &img).unwrap();
+            frames.push(afm_core::capture::Frame {
+                file_path: path,
+                object_to_world: Mat4::IDENTITY,
+                time_s: None,
+                mask_path: None,
+            });
+        }
+        let cap = Capture {
+            dir: dir.path().to_path_buf(),
+            camera: cam,
+            mesh: "mesh.obj".into(),
+            color: afm_core::capture::ColorEncoding::Linear,
+            exposure: 1.0,
+            frames,
+            stage: Some(json!({"pose_source": {"poses": "placeholder"}})),
+            truth: None,
+        };
+        cap.save(dir.path()).unwrap();
+        // Marks: visible mesh vertices at the true first pose, clicked to 0.3 px.
+        let k = Pinhole::of(&cam).unwrap();
+        let p0 = Pose::from_mat4(cam.camera_to_world.as_dmat4().inverse() * truth[0].as_dmat4());
+        let mut rng = afm_core::synth::Rng::new(4);
+        let points: Vec<(DVec2, DVec3)> = mesh
+            .positions
+            .iter()
+            .step_by(37)
+            .map(|p| p.as_dvec3())
+            .filter(|x| p0.apply(*x).z < 3.3)
+            .take(10)
+            .map(|x| {
+                let px = k.project(p0.apply(x)).unwrap()
+                    + DVec2::new(rng.normal() as f64, rng.normal() as f64) * 0.3;
+                (px, x)
+            })
+            .collect();
+        assert!(points.len() >= 6);
+        let marks = Correspondences { frame: 0, points };
+        let reg = register_capture(
+            dir.path(),
+            &FirstPose::Correspondences(marks),
+            &RegisterOptions::default(),
+            |_, _| {},
+        )
+        .unwrap();
+        let back = Capture::load(dir.path()).unwrap();
+        let written: Vec<Mat4> = back.frames.iter().map(|f| f.object_to_world).collect();
+        let errs = rotation_errors(&written, &truth);
+        let mean = errs.iter().sum::<f64>() / errs.len() as f64;
+        assert!(mean < 1.0 && errs[0] < 1.0, "{errs:?}");
+        assert_eq!(reg.poses.len(), 16);
+        let st = back.stage.unwrap();
+        assert_eq!(st["pose_source"]["poses"], "registered");
+        assert_eq!(st["registration"]["frames"], 16);
+        assert_eq!(st["registration"]["first_pose"]["from"], "correspondences");
     }
 
     #[test]
