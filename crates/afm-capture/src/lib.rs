@@ -5,7 +5,9 @@
 //! pan-tilt unit ([`ptu::PtuD46`]), a GRBL 1.1 turntable ([`grbl::Grbl`]) and an in-process
 //! simulation ([`sim::SimStage`]); a port-spec parser ([`open_stage`]); rotation plans
 //! ([`plan`]); and a step-and-shoot acquisition loop that can be resumed
-//! ([`acquire::step_and_shoot`]).
+//! ([`acquire::step_and_shoot`]); camera calibration by Zhang's method ([`calibrate`]),
+//! video import through FFmpeg ([`video`]) and registration of the mesh to every frame,
+//! the paper's §5 ([`register`]), on small dense solvers ([`linalg`]).
 //!
 //! Rule kept by every backend: a pose is never reported as known when it is not. Angles come
 //! from querying the controller after it stopped, never from what was commanded, and after
