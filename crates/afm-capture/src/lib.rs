@@ -5,7 +5,9 @@
 //! pan-tilt unit ([`ptu::PtuD46`]), a GRBL 1.1 turntable ([`grbl::Grbl`]) and an in-process
 //! simulation ([`sim::SimStage`]); a port-spec parser ([`open_stage`]); rotation plans
 //! ([`plan`]); and a step-and-shoot acquisition loop that can be resumed
-//! ([`acquire::step_and_shoot`]).
+//! ([`acquire::step_and_shoot`]); camera calibration by Zhang's method ([`calibrate`]),
+//! video import through FFmpeg ([`video`]) and registration of the mesh to every frame,
+//! the paper's §5 ([`register`]), on small dense solvers ([`linalg`]).
 //!
 //! Rule kept by every backend: a pose is never reported as known when it is not. Angles come
 //! from querying the controller after it stopped, never from what was commanded, and after
@@ -15,16 +17,20 @@
 //! ([`emulator`], also available to the CLI with the `emulators` feature).
 
 pub mod acquire;
+pub mod calibrate;
 #[cfg(any(test, feature = "emulators"))]
 pub mod emulator;
 pub mod error;
 pub mod grbl;
+pub mod linalg;
 mod link;
 pub mod plan;
 pub mod ptu;
+pub mod register;
 pub mod sim;
 pub mod spec;
 pub mod stage;
+pub mod video;
 
 pub use acquire::{step_and_shoot, FrameRecord, ShootOptions, Summary};
 pub use error::{Error, Result};

@@ -33,6 +33,16 @@ enum Command {
     Reconstruct(cmd::reconstruct::ReconstructArgs),
     /// Diagnostics against ground truth (each stage alone given the truth).
     Validate(cmd::validate::ValidateArgs),
+    /// Drive a rotation stage: status, home, move (bring-up).
+    Stage(cmd::capture::StageArgs),
+    /// Step-and-shoot capture with a rotation stage and a camera command (resumable).
+    Capture(cmd::capture::CaptureArgs),
+    /// Import a video (via ffmpeg) as a capture folder: timestamps, crop, linearise, undistort.
+    ImportVideo(cmd::capture::ImportVideoArgs),
+    /// Calibrate a camera from checkerboard photos (Zhang's method, radial distortion).
+    Calibrate(cmd::capture::CalibrateArgs),
+    /// Register the mesh to every frame of a capture (PnP, then Lucas-Kanade tracking).
+    Register(cmd::capture::RegisterArgs),
     /// The embedded default job: synthesise a patchwork sphere, reconstruct it, score it.
     Demo(DemoArgs),
 }
@@ -152,6 +162,11 @@ fn dispatch(c: Command) -> anyhow::Result<()> {
         Command::Bench(a) => cmd::bench::run(a),
         Command::Reconstruct(a) => cmd::reconstruct::run(a),
         Command::Validate(a) => cmd::validate::run(a),
+        Command::Stage(a) => cmd::capture::stage(a),
+        Command::Capture(a) => cmd::capture::capture(a),
+        Command::ImportVideo(a) => cmd::capture::import(a),
+        Command::Calibrate(a) => cmd::capture::calibrate(a),
+        Command::Register(a) => cmd::capture::register(a),
         Command::Demo(a) => demo(a),
     }
 }
