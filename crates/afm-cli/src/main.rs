@@ -60,7 +60,7 @@ struct DemoArgs {
     #[arg(long, default_value_t = 96)]
     frames: u32,
     /// Iterations of the reconstruction after the initialisation.
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = 3)]
     iterations: u32,
 }
 
