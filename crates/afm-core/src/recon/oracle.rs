@@ -123,11 +123,7 @@ pub fn push_material_errors(
     let groups = material_groups(truth, Some(maps));
     for (gi, g) in groups.iter().enumerate() {
         let med = |f: &dyn Fn(usize) -> f32| -> f64 {
-            let mut v: Vec<f32> =
-                g.iter()
-                    .map(|&t| f(t))
-                    .filter(|x| x.is_finite())
-                    .collect();
+            let mut v: Vec<f32> = g.iter().map(|&t| f(t)).filter(|x| x.is_finite()).collect();
             v.sort_by(|a, b| a.total_cmp(b));
             v.get(v.len() / 2).copied().unwrap_or(f32::NAN) as f64
         };
