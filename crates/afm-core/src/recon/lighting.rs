@@ -688,8 +688,10 @@ mod tests {
             .sum::<f32>()
             / truth.len() as f32;
         let init = CubeMap::constant(n, Vec3::splat(mean));
+        // Algorithm 1 alone (no projected-gradient start).
         let params = WalkParams {
             iterations: 30,
+            presolve_iterations: 0,
             ..Default::default()
         };
         let (out, stats) = problem.solve(&init, &params, 0.1, 7);
@@ -706,5 +708,18 @@ mod tests {
         };
         assert!(err(&out) < err(&init), "{} vs {}", err(&out), err(&init));
         assert!(out.data.iter().all(|v| v.min_element() >= 0.0));
+        // The projected-gradient start, on the same walk budget, ends lower still.
+        let with_presolve = WalkParams {
+            iterations: 30,
+            ..Default::default()
+        };
+        let (out2, stats2) = problem.solve(&init, &with_presolve, 0.1, 7);
+        assert!(
+            stats2.objective_after < stats.objective_after,
+            "{} vs {}",
+            stats2.objective_after,
+            stats.objective_after
+        );
+        assert!(out2.data.iter().all(|v| v.min_element() >= 0.0));
     }
 }

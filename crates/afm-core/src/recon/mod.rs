@@ -850,8 +850,11 @@ impl<'a> Solver<'a> {
                         }
                     })
                     .collect();
-                let shadow = ShadowTable::from_ndf(&ps.ndf());
-                refine::refine_point(&obs, &light, ps.lambda_rad, &shadow)
+                let ndf = ps.ndf();
+                let shadow = ShadowTable::from_ndf(&ndf);
+                // Resolve the core of the current estimate, or one a little sharper.
+                let core = 0.7 * ndf.half_max_rad();
+                refine::refine_point(&obs, &light, ps.lambda_rad, core, &shadow)
             })
             .collect();
         for (ps, r) in ck.points.iter_mut().zip(out) {

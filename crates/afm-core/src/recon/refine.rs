@@ -16,8 +16,9 @@
 //! luminance; the per-channel albedos come from §4.2 afterwards.
 //!
 //! `A_k` is integrated on a cube-map level whose texels are at most twice the spacing of
-//! the hat functions in incoming directions (`2 lambda / 31`), within limits; the
-//! monotone constraint carries the shape between texels.
+//! the hat functions in incoming directions (`2 lambda / 31`), and near the lobe's core on
+//! a level whose texels are no wider than the current NDF's half width at half maximum
+//! (within 16-128 texels per edge); the monotone constraint carries the shape between.
 
 use crate::brdf::{specular_geometry, ShadowTable, FRESNEL_IOR};
 use crate::cubemap::{luminance, CubeGeometry, CubeMap};
@@ -84,12 +85,15 @@ pub struct Refined {
     pub rho_s_lum: f32,
 }
 
-/// `A_k(t)` for one observation (luminance).
+/// `A_k(t)` for one observation (luminance). The footprint is integrated on the level
+/// matched to the hat spacing; texels near the lobe's core (within six times `core_rad`,
+/// the current NDF's half width at half maximum) on children matched to the core.
 pub fn design(
     light: &RefineLighting,
     n: Vec3,
     wo: Vec3,
     lambda_rad: f32,
+    core_rad: f32,
     shadow: &ShadowTable,
 ) -> [f64; NDF_SAMPLES] {
     let mut a = [0.0f64; NDF_SAMPLES];
@@ -99,19 +103,41 @@ pub fn design(
     }
     let r = (2.0 * co * n - wo).normalize();
     // Texels up to twice the hat spacing: the monotone constraint carries the shape
-    // between them, at a quarter of the cost.
+    // between them.
     let spacing = 4.0 * lambda_rad / (NDF_SAMPLES - 1) as f32;
     let (geo, lum) = light.level_for(spacing);
+    let (fgeo, flum) = light.level_for(core_rad.max(1e-3));
+    let s = (fgeo.n / geo.n).max(1);
     let texel = std::f32::consts::FRAC_PI_2 / geo.n as f32;
     let cone = (2.0 * lambda_rad + 1.5 * texel).min(std::f32::consts::PI);
-    geo.for_each_in_cone(r, cone, |k| {
-        let wi = geo.direction[k];
+    let core_cos = (12.0 * core_rad + 1.5 * texel)
+        .min(std::f32::consts::PI)
+        .cos();
+    let mut add = |wi: Vec3, dw: f32, e: f32| {
         if let Some((th, gf)) = specular_geometry(shadow, n, wi, wo, FRESNEL_IOR) {
             if let Some((j, f)) = TabulatedNdf::hat_weights(lambda_rad, th) {
-                let c = (gf * geo.solid_angle_sr[k] * lum[k]) as f64;
+                let c = (gf * dw * e) as f64;
                 a[j] += c * (1.0 - f) as f64;
                 a[j + 1] += c * f as f64;
             }
+        }
+    };
+    let nn = geo.n;
+    geo.for_each_in_cone(r, cone, |k| {
+        let wi = geo.direction[k];
+        if s > 1 && wi.dot(r) >= core_cos {
+            let face = k / (nn * nn);
+            let j = (k / nn) % nn;
+            let i = k % nn;
+            let fnn = nn * s;
+            for b in 0..s {
+                for c in 0..s {
+                    let f = face * fnn * fnn + (j * s + b) * fnn + (i * s + c);
+                    add(fgeo.direction[f], fgeo.solid_angle_sr[f], flum[f]);
+                }
+            }
+        } else {
+            add(wi, geo.solid_angle_sr[k], lum[k]);
         }
     });
     a
@@ -122,13 +148,21 @@ pub fn refine_point(
     obs: &[RefineObservation],
     light: &RefineLighting,
     lambda_rad: f32,
+    core_rad: f32,
     shadow: &ShadowTable,
 ) -> Option<Refined> {
     const NV: usize = NDF_SAMPLES + 1;
     let mut eq = NormalEquations::new(NV);
     let mut row = [0.0f64; NV];
     for o in obs {
-        let a = design(light, o.normal_world, o.view_world, lambda_rad, shadow);
+        let a = design(
+            light,
+            o.normal_world,
+            o.view_world,
+            lambda_rad,
+            core_rad,
+            shadow,
+        );
         row[0] = o.diffuse_trace as f64;
         // u-columns: Dbar_k = sum_{j >= k} u_j, so column j of u is sum_{k <= j} a_k.
         let mut acc = 0.0f64;
@@ -199,7 +233,7 @@ mod tests {
                 diffuse_trace: luminance(env.irradiance(n)) / std::f32::consts::PI,
             });
         }
-        let fit = refine_point(&obs, &light, lambda, &brdf.shadow).unwrap();
+        let fit = refine_point(&obs, &light, lambda, truth.half_max_rad(), &brdf.shadow).unwrap();
         let got = fit.ndf.unwrap();
         let (mut num, mut den) = (0.0f64, 0.0f64);
         for i in 0..200 {
