@@ -111,7 +111,7 @@ impl Default for Params {
             lighting_min_n: 8,
             lighting_floor_n: 8,
             lighting_store_n: 64,
-            edge_max_n: 64,
+            edge_max_n: 32,
             walk: lighting::WalkParams::default(),
             lighting_points: 3000,
             lighting_rows: 12000,
@@ -852,8 +852,8 @@ impl<'a> Solver<'a> {
                     .collect();
                 let ndf = ps.ndf();
                 let shadow = ShadowTable::from_ndf(&ndf);
-                // Resolve the core of the current estimate, or one a little sharper.
-                let core = 0.7 * ndf.half_max_rad();
+                // Resolve the core of the current estimate.
+                let core = ndf.half_max_rad();
                 refine::refine_point(&obs, &light, ps.lambda_rad, core, &shadow)
             })
             .collect();
@@ -919,8 +919,14 @@ impl<'a> Solver<'a> {
         let t = Instant::now();
         let (edges, enhanced) = self.ndf_stage(ck, &mut stats);
         if self.params.refine {
+            let tr = Instant::now();
             let sharp = self.params.refine_sharpened.then_some(&enhanced);
             self.refine_stage(ck, sharp);
+            self.progress.message(&format!(
+                "  NDF: eq. 10 {:.1}s, refinement {:.1}s",
+                tr.duration_since(t).as_secs_f64(),
+                tr.elapsed().as_secs_f64()
+            ));
         }
         stats.seconds_ndf = t.elapsed().as_secs_f64();
         let t = Instant::now();

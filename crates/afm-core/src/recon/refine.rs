@@ -86,7 +86,7 @@ pub struct Refined {
 }
 
 /// `A_k(t)` for one observation (luminance). The footprint is integrated on the level
-/// matched to the hat spacing; texels near the lobe's core (within six times `core_rad`,
+/// matched to the hat spacing; texels near the lobe's core (within eight times `core_rad`,
 /// the current NDF's half width at half maximum) on children matched to the core.
 pub fn design(
     light: &RefineLighting,
@@ -110,7 +110,7 @@ pub fn design(
     let s = (fgeo.n / geo.n).max(1);
     let texel = std::f32::consts::FRAC_PI_2 / geo.n as f32;
     let cone = (2.0 * lambda_rad + 1.5 * texel).min(std::f32::consts::PI);
-    let core_cos = (12.0 * core_rad + 1.5 * texel)
+    let core_cos = (8.0 * core_rad + 1.5 * texel)
         .min(std::f32::consts::PI)
         .cos();
     let mut add = |wi: Vec3, dw: f32, e: f32| {
