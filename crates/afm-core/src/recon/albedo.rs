@@ -39,6 +39,45 @@ pub fn fit_albedo(obs: &[AlbedoObservation], irls_iterations: usize) -> (Vec3, V
     (rho_d, rho_s, rms)
 }
 
+/// [`fit_albedo`] with model selection (not in the paper): the specular term is kept only
+/// where it lowers the RMS residual (luminance-weighted) of the diffuse-only fit by at least
+/// `min_gain` (a fraction). A broad lobe can otherwise absorb the shading of a diffuse
+/// point, and its albedo spreads. Returns `(rho_d, rho_s, rms, specular_kept)`.
+pub fn fit_albedo_selected(
+    obs: &[AlbedoObservation],
+    irls_iterations: usize,
+    min_gain: f32,
+) -> (Vec3, Vec3, Vec3, bool) {
+    let (d, s, rms) = fit_albedo(obs, irls_iterations);
+    if min_gain <= 0.0 || s == Vec3::ZERO {
+        return (d, s, rms, s != Vec3::ZERO);
+    }
+    let diffuse_only: Vec<AlbedoObservation> = obs
+        .iter()
+        .map(|o| AlbedoObservation {
+            specular_trace: Vec3::ZERO,
+            ..*o
+        })
+        .collect();
+    let (d0, _, rms0) = fit_albedo(&diffuse_only, irls_iterations);
+    // Plain (unweighted) residuals: the robust weights of a diffuse-only fit would treat
+    // the highlights themselves as outliers.
+    let plain = |d: Vec3, s: Vec3| -> f64 {
+        obs.iter()
+            .map(|o| {
+                let r = o.observed - d * o.diffuse_trace - s * o.specular_trace;
+                crate::cubemap::luminance(r * r) as f64
+            })
+            .sum::<f64>()
+    };
+    let (e1, e0) = (plain(d, s).sqrt(), plain(d0, Vec3::ZERO).sqrt());
+    if e1 > (1.0 - min_gain as f64) * e0 {
+        (d0, Vec3::ZERO, rms0, false)
+    } else {
+        (d, s, rms, true)
+    }
+}
+
 fn fit_channel(
     obs: impl Iterator<Item = (f32, f32, f32)> + Clone,
     iterations: usize,
@@ -125,6 +164,37 @@ fn nnls2(data: &[(f64, f64, f64)], w: &[f64]) -> (f64, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn model_selection_drops_a_lobe_that_explains_little_and_keeps_a_real_one() {
+        // Diffuse truth with noise: the lobe's trace explains nothing and must be
+        // dropped; with a highlight of that shape in the data it must be kept.
+        let mut rng = crate::synth::Rng::new(5);
+        let mk = |spec_in_truth: f32, rng: &mut crate::synth::Rng| -> Vec<AlbedoObservation> {
+            (0..200)
+                .map(|i| {
+                    let x = i as f32 / 200.0;
+                    let diffuse = 0.5 + 0.4 * (6.0 * x).sin();
+                    let spec = (-(x - 0.5).powi(2) / 0.002).exp();
+                    let t = 0.4 * diffuse + spec_in_truth * spec + 0.01 * rng.normal();
+                    AlbedoObservation {
+                        observed: Vec3::splat(t),
+                        diffuse_trace: Vec3::splat(diffuse),
+                        specular_trace: Vec3::splat(spec),
+                    }
+                })
+                .collect()
+        };
+        let (d, s, _, kept) = fit_albedo_selected(&mk(0.0, &mut rng), 4, 0.3);
+        assert!(!kept && s == Vec3::ZERO, "kept {kept} rho_s {s}");
+        assert!((d.x - 0.4).abs() < 0.01, "rho_d {d}");
+        let (d, s, _, kept) = fit_albedo_selected(&mk(2.0, &mut rng), 4, 0.3);
+        assert!(kept, "a real highlight must keep its lobe");
+        assert!(
+            (s.x - 2.0).abs() < 0.2 && (d.x - 0.4).abs() < 0.05,
+            "rho_d {d} rho_s {s}"
+        );
+    }
 
     #[test]
     fn recovers_known_albedos_and_resists_outliers() {

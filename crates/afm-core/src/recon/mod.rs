@@ -88,6 +88,11 @@ pub struct Params {
     pub refine_sharpened: bool,
     /// Observations per point the refinement uses at most (evenly thinned).
     pub refine_observations: usize,
+    /// The albedo fit keeps a specular term only where it lowers the diffuse-only
+    /// residual by this fraction ([`albedo::fit_albedo_selected`]; 0, the default, always
+    /// keeps it: at 0.3 the demo's relit error rose from 17.7% to 19.6% and the
+    /// diffuse-only patchwork did not improve, so it is off until the lighting is better).
+    pub specular_min_gain: f32,
     /// IRLS iterations of the robust albedo fit.
     pub albedo_irls: usize,
     /// Points with fewer valid observations are invalid (never seen well enough).
@@ -119,6 +124,7 @@ impl Default for Params {
             refine: true,
             refine_sharpened: true,
             refine_observations: 160,
+            specular_min_gain: 0.0,
             albedo_irls: 4,
             min_observations: 8,
         }
@@ -896,7 +902,8 @@ impl<'a> Solver<'a> {
                         }
                     })
                     .collect();
-                let (d, s, _) = albedo::fit_albedo(&obs, irls);
+                let (d, s, _, _) =
+                    albedo::fit_albedo_selected(&obs, irls, self.params.specular_min_gain);
                 Some((d, s))
             })
             .collect();
