@@ -374,6 +374,34 @@ impl LightingProblem {
         (out, stats)
     }
 
+    /// Eq. 16's data term `sum w r^2 / z` and its prior `sum_{m, 4 neighbours}
+    /// (d^2 + eps2)^(exponent / 2) / 2` (the exact `|d|^exponent` at `eps2 = 0`).
+    fn data_and_prior(
+        &self,
+        e: &[f32],
+        res: &[f32],
+        w: &[f32],
+        z: f64,
+        exponent: f32,
+        eps2: f64,
+    ) -> (f64, f64) {
+        let data: f64 = res
+            .iter()
+            .zip(w)
+            .map(|(r, wi)| (wi * r * r) as f64)
+            .sum::<f64>()
+            / z;
+        let half_p = 0.5 * exponent as f64;
+        let mut prior = 0.0f64;
+        for (m, nb) in self.neighbours.iter().enumerate() {
+            for &j in nb {
+                let d = (e[m] - e[j as usize]) as f64;
+                prior += 0.5 * (d * d + eps2).powf(half_p);
+            }
+        }
+        (data, prior)
+    }
+
     /// `sum_i w_i rho_i k_im x_i` for every texel `m` (the operator's transpose).
     fn transpose_apply(&self, rho: &[f32], w: &[f32], x: &[f32]) -> Vec<f32> {
         (0..self.geo.len())
@@ -430,19 +458,7 @@ impl LightingProblem {
         let eps2 = (0.01 * mean_e).powi(2);
         let half_p = 0.5 * p.exponent as f64;
         let f_of = |e: &[f32], res: &[f32]| -> f64 {
-            let data: f64 = res
-                .iter()
-                .zip(&w)
-                .map(|(r, wi)| (wi * r * r) as f64)
-                .sum::<f64>()
-                / z;
-            let mut prior = 0.0f64;
-            for m in 0..k_texels {
-                for &j in &self.neighbours[m] {
-                    let d = (e[m] - e[j as usize]) as f64;
-                    prior += 0.5 * (d * d + eps2).powf(half_p);
-                }
-            }
+            let (data, prior) = self.data_and_prior(e, res, &w, z, p.exponent, eps2);
             data + prior * prior_scale
         };
         let grad_of = |e: &[f32], res: &[f32]| -> Vec<f32> {
@@ -543,18 +559,7 @@ impl LightingProblem {
             p.lambda as f64 / (k_texels as f64 * (mean_e as f64).powf(p.exponent as f64));
         let min_scale = p.lambda_reg as f64 / mean_e as f64;
         let objective = |e: &[f32], res: &[f32]| -> f64 {
-            let data: f64 = res
-                .iter()
-                .zip(&w)
-                .map(|(r, wi)| (wi * r * r) as f64)
-                .sum::<f64>()
-                / z;
-            let mut prior = 0.0f64;
-            for m in 0..k_texels {
-                for &j in &self.neighbours[m] {
-                    prior += 0.5 * ((e[m] - e[j as usize]).abs() as f64).powf(p.exponent as f64);
-                }
-            }
+            let (data, prior) = self.data_and_prior(e, res, &w, z, p.exponent, 0.0);
             let min = e.iter().cloned().fold(f32::INFINITY, f32::min) as f64;
             data + prior * prior_scale + min * min_scale
         };
