@@ -1,14 +1,27 @@
 //! The image renderer used by `afm synth` and `afm relight`: the object seen by the camera
 //! at a pose, with a per-point svBRDF, under a distant environment.
 //!
-//! Shading happens in texture space: every surface point (atlas texel or vertex) that faces
-//! the camera gets its outgoing radiance from the trace integral of eq. 6, and each of the
-//! image's `s x s` samples per pixel interpolates the shaded points at its surface
-//! position (bilinear in the atlas, barycentric over vertices). Pixels average their
-//! samples; samples that miss the object are black. Like the paper (§3) the renderer
-//! ignores interreflections and the object's shadowing of its own environment, so synthetic
-//! captures obey exactly the model the reconstruction inverts; only the camera's view is
-//! occluded (the rasteriser's depth test).
+//! Two ways to shade, both with `s x s` samples per pixel that are averaged (samples that
+//! miss the object are black):
+//!
+//! - [`render_shaded`] (`afm synth --shading samples`) shades every sample: the
+//!   svBRDF and the shading normal are interpolated from the surface points at the
+//!   sample's surface position (bilinear in the atlas, barycentric over vertices; a blend
+//!   of BRDFs is evaluated as the blend of their radiances), and the trace integral of
+//!   eq. 6 is evaluated there. The surface is continuous, as a real object is, and a
+//!   point's trace read at its own centre sees its own material and normal.
+//! - [`shade_points`] + [`render_image`] (the default of `afm synth`, and `afm relight`)
+//!   shade each point once and interpolate the radiance of the points that face the
+//!   camera. Neighbouring points' highlights then bleed into each other's traces (on a
+//!   24x24-point sphere neighbours' normals are 7.5 degrees apart, wider than a sharp
+//!   lobe): at the truth, the forward-model residual of the demo's capture (96 px, one
+//!   sample per pixel) is 6.9% this way and 4.4% with every sample shaded. Shading every
+//!   sample costs one trace integral per sample and neighbouring material, about 40 times
+//!   more there.
+//!
+//! Like the paper (§3) the renderer ignores interreflections and the object's shadowing of
+//! its own environment, so synthetic captures obey exactly the model the reconstruction
+//! inverts; only the camera's view is occluded (the rasteriser's depth test).
 
 use crate::brdf::Microfacet;
 use crate::camera::Camera;
@@ -166,6 +179,136 @@ impl<'a> PointInterpolator<'a> {
     }
 }
 
+fn check_samples_per_axis(samples_per_axis: u32) -> crate::Result<()> {
+    if samples_per_axis == 0 || samples_per_axis.is_multiple_of(2) {
+        return Err(crate::Error::invalid(format!(
+            "samples per pixel axis must be odd (one sample at the pixel centre), got {samples_per_axis}"
+        )));
+    }
+    Ok(())
+}
+
+/// How [`crate::synth::SynthScene`] shades its frames (see the module docs).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Shading {
+    /// Each surface point once, the radiance interpolated ([`render_image`]).
+    Points,
+    /// Every sample, the materials interpolated ([`render_shaded`]).
+    Samples,
+}
+
+impl Shading {
+    /// `"points"` or `"samples"`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Shading::Points => "points",
+            Shading::Samples => "samples",
+        }
+    }
+}
+
+/// Renders the object shading every sample (see the module docs): rasterise with
+/// `samples_per_axis^2` (odd) samples per pixel, interpolate the points' materials and
+/// shading normals at each sample's surface position, evaluate eq. 6 there with
+/// `backend`, average per pixel.
+pub fn render_shaded(
+    surface: &ShadedSurface,
+    env: &Lighting,
+    backend: &dyn TraceBackend,
+    camera: &Camera,
+    object_to_world: Mat4,
+    samples_per_axis: u32,
+) -> crate::Result<RenderedImage> {
+    check_samples_per_axis(samples_per_axis)?;
+    let s = samples_per_axis;
+    let mesh = surface.mesh;
+    let gbuf: GBuffer = rasterize(mesh, object_to_world, camera, s);
+    let interp = PointInterpolator::new(mesh, surface.points);
+    let normals = surface
+        .shading_normal_object
+        .unwrap_or(&surface.points.normal_object);
+    let rot = rotation_of(object_to_world);
+    let (w, h) = (camera.width, camera.height);
+    // Per image row: the queries of its samples (one per distinct material at a sample)
+    // and, per query, the pixel and the weight it adds with.
+    type Row = (Vec<TraceQuery>, Vec<(u32, f32)>);
+    let rows: Vec<Row> = (0..h)
+        .into_par_iter()
+        .map(|y| {
+            let mut wts = Vec::with_capacity(4);
+            let mut by_material: Vec<(u32, f32)> = Vec::with_capacity(4);
+            let mut queries = Vec::new();
+            let mut targets = Vec::new();
+            for x in 0..w {
+                for sy in 0..s {
+                    for sx in 0..s {
+                        let k = gbuf.sample_index(x * s + sx, y * s + sy);
+                        let tri = gbuf.triangle[k];
+                        if tri == u32::MAX {
+                            continue;
+                        }
+                        let bary = gbuf.barycentric[k];
+                        interp.weights(tri, bary, &mut wts);
+                        let mut n = Vec3::ZERO;
+                        by_material.clear();
+                        for &(p, wt) in &wts {
+                            n += normals[p as usize] * wt;
+                            let m = surface.material_of_point[p as usize];
+                            if m == u32::MAX {
+                                continue;
+                            }
+                            match by_material.iter_mut().find(|e| e.0 == m) {
+                                Some(e) => e.1 += wt,
+                                None => by_material.push((m, wt)),
+                            }
+                        }
+                        let idx = mesh.indices[tri as usize];
+                        let pos = mesh.positions[idx[0] as usize] * (1.0 - bary.x - bary.y)
+                            + mesh.positions[idx[1] as usize] * bary.x
+                            + mesh.positions[idx[2] as usize] * bary.y;
+                        let nw = (rot * n).normalize_or_zero();
+                        let vw = camera.direction_to_camera(object_to_world.transform_point3(pos));
+                        if nw.dot(vw) <= 0.0 {
+                            continue;
+                        }
+                        for &(m, wt) in &by_material {
+                            queries.push(TraceQuery {
+                                normal_world: nw,
+                                view_world: vw,
+                                material: m,
+                            });
+                            targets.push((x, wt));
+                        }
+                    }
+                }
+            }
+            (queries, targets)
+        })
+        .collect();
+    let mut queries = Vec::new();
+    let mut targets = Vec::new();
+    for (y, (q, t)) in rows.into_iter().enumerate() {
+        queries.extend(q);
+        targets.extend(t.into_iter().map(|(x, wt)| (y as u32 * w + x, wt)));
+    }
+    let shaded = backend.radiance(env, surface.materials, &queries)?;
+    let mut radiance = vec![Vec3::ZERO; (w * h) as usize];
+    let norm = 1.0 / (s * s) as f32;
+    for (l, (pix, wt)) in shaded.iter().zip(&targets) {
+        radiance[*pix as usize] += *l * (wt * norm);
+    }
+    let mask = (0..h)
+        .flat_map(|y| (0..w).map(move |x| (x, y)))
+        .map(|(x, y)| gbuf.triangle[gbuf.sample_index(x * s + s / 2, y * s + s / 2)] != u32::MAX)
+        .collect();
+    Ok(RenderedImage {
+        width: w,
+        height: h,
+        radiance,
+        mask,
+    })
+}
+
 /// Renders the object: rasterise with `samples_per_axis^2` samples per pixel, interpolate
 /// the shaded points at each sample, average per pixel. `samples_per_axis` must be odd so
 /// that one sample sits at the pixel centre, which defines the mask.
@@ -177,15 +320,21 @@ pub fn render_image(
     object_to_world: Mat4,
     samples_per_axis: u32,
 ) -> crate::Result<RenderedImage> {
-    if samples_per_axis == 0 || samples_per_axis.is_multiple_of(2) {
-        return Err(crate::Error::invalid(format!(
-            "samples per pixel axis must be odd (one sample at the pixel centre), got {samples_per_axis}"
-        )));
-    }
+    check_samples_per_axis(samples_per_axis)?;
     let s = samples_per_axis;
     let gbuf: GBuffer = rasterize(mesh, object_to_world, camera, s);
     let interp = PointInterpolator::new(mesh, points);
     let (w, h) = (camera.width, camera.height);
+    // Points facing away from the camera have no radiance towards it; a sample on the
+    // visible surface next to the silhouette interpolates only the points that face the
+    // camera (weights renormalised), or it would be darkened by its hidden neighbours.
+    let rot = rotation_of(object_to_world);
+    let facing: Vec<bool> = (0..points.len())
+        .map(|p| {
+            let pw = object_to_world.transform_point3(points.position_object[p]);
+            (rot * points.normal_object[p]).dot(camera.direction_to_camera(pw)) > 0.0
+        })
+        .collect();
     let rows: Vec<(Vec<Vec3>, Vec<bool>)> = (0..h)
         .into_par_iter()
         .map(|y| {
@@ -202,8 +351,15 @@ pub fn render_image(
                             continue;
                         }
                         interp.weights(tri, gbuf.barycentric[k], &mut wts);
+                        let (mut sum, mut wsum) = (Vec3::ZERO, 0.0f32);
                         for &(p, wt) in &wts {
-                            acc += point_radiance[p as usize] * wt;
+                            if facing[p as usize] {
+                                sum += point_radiance[p as usize] * wt;
+                                wsum += wt;
+                            }
+                        }
+                        if wsum > 0.0 {
+                            acc += sum / wsum;
                         }
                     }
                 }
@@ -226,4 +382,67 @@ pub fn render_image(
         radiance,
         mask,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cubemap::CubeMap;
+    use crate::integral::Prefiltered;
+    use crate::ndf::TabulatedNdf;
+
+    #[test]
+    fn both_shadings_give_a_lambertian_sphere_under_constant_light_its_analytic_radiance() {
+        // Lambertian rho_d under a constant environment L: the irradiance is pi L at every
+        // normal, so every pixel fully on the object has radiance rho_d L.
+        let mesh = Mesh::uv_sphere(1.0, 24, 48);
+        let points = SurfacePoints::uv_atlas(&mesh, 16, 16).unwrap();
+        let materials = [Microfacet::new(
+            Vec3::new(0.5, 0.25, 0.1),
+            Vec3::ZERO,
+            TabulatedNdf::ggx(0.2),
+        )];
+        let material_of_point = vec![0u32; points.len()];
+        let surface = ShadedSurface {
+            mesh: &mesh,
+            points: &points,
+            materials: &materials,
+            material_of_point: &material_of_point,
+            shading_normal_object: None,
+        };
+        let env = Lighting::new(CubeMap::constant(16, Vec3::splat(2.0)));
+        let camera = Camera::look_at_pinhole(Vec3::new(0.0, 0.0, 3.6), Vec3::ZERO, 48, 48, 0.75);
+        let pose = Mat4::from_rotation_y(0.4);
+        let shaded = render_shaded(&surface, &env, &Prefiltered, &camera, pose, 3).unwrap();
+        let rad = shade_points(&surface, &env, &Prefiltered, &camera, pose).unwrap();
+        let interpolated = render_image(&mesh, &points, &rad, &camera, pose, 3).unwrap();
+        let want = Vec3::new(1.0, 0.5, 0.2);
+        let gbuf = rasterize(&mesh, pose, &camera, 3);
+        let mut interior = 0;
+        for y in 0..48u32 {
+            for x in 0..48u32 {
+                let full = (0..3).all(|sy| {
+                    (0..3).all(|sx| {
+                        gbuf.triangle[gbuf.sample_index(3 * x + sx, 3 * y + sy)] != u32::MAX
+                    })
+                });
+                let i = (y * 48 + x) as usize;
+                if !full {
+                    continue;
+                }
+                interior += 1;
+                // Up to the silhouette: interpolation skips the points that face away
+                // (they would darken the pixels next to it by up to 25% here).
+                for (name, img) in [("shaded", &shaded), ("interpolated", &interpolated)] {
+                    let got = img.radiance[i];
+                    assert!(
+                        (got - want).abs().max_element() < 0.01,
+                        "{name}: pixel ({x}, {y}) is {got}, want {want}"
+                    );
+                }
+            }
+        }
+        assert!(interior > 300, "only {interior} interior pixels");
+        assert_eq!(shaded.mask, interpolated.mask);
+    }
 }

@@ -14,7 +14,9 @@ use crate::integral::{Lighting, TraceBackend};
 use crate::mesh::Mesh;
 use crate::ndf::TabulatedNdf;
 use crate::points::SurfacePoints;
-use crate::render::{render_image, shade_points, RenderedImage, ShadedSurface};
+use crate::render::{
+    render_image, render_shaded, shade_points, RenderedImage, ShadedSurface, Shading,
+};
 use glam::{Mat4, Quat, Vec2, Vec3};
 
 /// NDF families for synthetic materials.
@@ -233,6 +235,8 @@ pub struct SynthOutput {
     pub true_poses: Vec<Mat4>,
     pub recorded_poses: Vec<Mat4>,
     pub frames: Vec<RenderedImage>,
+    /// How the frames were shaded.
+    pub shading: Shading,
 }
 
 impl SynthScene {
@@ -335,10 +339,20 @@ impl SynthScene {
         )
     }
 
-    /// Renders every frame.
+    /// Renders every frame, shading per point ([`Shading::Points`]).
     pub fn render(
         &self,
         backend: &dyn TraceBackend,
+        progress: impl FnMut(usize),
+    ) -> crate::Result<SynthOutput> {
+        self.render_with(backend, Shading::Points, progress)
+    }
+
+    /// Renders every frame with the given shading.
+    pub fn render_with(
+        &self,
+        backend: &dyn TraceBackend,
+        shading: Shading,
         mut progress: impl FnMut(usize),
     ) -> crate::Result<SynthOutput> {
         let points = self.shading_points()?;
@@ -368,15 +382,27 @@ impl SynthScene {
             };
             let recorded = Mat4::from_translation(self.centre_world)
                 * Mat4::from_quat(Quat::from_axis_angle(drift_axis, drift) * rot);
-            let radiance = shade_points(&surface, &lighting, backend, &self.camera, pose)?;
-            let mut img = render_image(
-                &self.mesh,
-                &points,
-                &radiance,
-                &self.camera,
-                pose,
-                self.samples_per_axis,
-            )?;
+            let mut img = match shading {
+                Shading::Points => {
+                    let radiance = shade_points(&surface, &lighting, backend, &self.camera, pose)?;
+                    render_image(
+                        &self.mesh,
+                        &points,
+                        &radiance,
+                        &self.camera,
+                        pose,
+                        self.samples_per_axis,
+                    )?
+                }
+                Shading::Samples => render_shaded(
+                    &surface,
+                    &lighting,
+                    backend,
+                    &self.camera,
+                    pose,
+                    self.samples_per_axis,
+                )?,
+            };
             if self.noise_rel > 0.0 {
                 let covered: Vec<f32> = img
                     .radiance
@@ -405,6 +431,7 @@ impl SynthScene {
             true_poses,
             recorded_poses,
             frames,
+            shading,
         })
     }
 }
@@ -638,6 +665,7 @@ pub fn write_capture(
             },
             "noise_rel": scene.noise_rel,
             "samples_per_axis": scene.samples_per_axis,
+            "shading": out.shading.name(),
             "seed": scene.seed,
         })),
     };

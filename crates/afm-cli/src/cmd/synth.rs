@@ -97,6 +97,11 @@ pub struct SynthArgs {
     /// Samples per pixel axis (odd).
     #[arg(long, default_value_t = 3)]
     pub spp: u32,
+    /// `points`: shade each surface point and interpolate the radiance (fast; neighbours'
+    /// highlights bleed into each other's traces); `samples`: shade every pixel sample with
+    /// the interpolated material (a continuous surface; about 100 times slower).
+    #[arg(long, default_value = "points", value_parser = ["points", "samples"])]
+    pub shading: String,
     /// Seed of the noise and perturbations.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -332,7 +337,15 @@ pub fn run(a: SynthArgs) -> anyhow::Result<()> {
     stages.start("render");
     let bar = progress(a.frames, "render");
     let out = scene
-        .render(trace.as_ref(), |_| bar.inc(1))
+        .render_with(
+            trace.as_ref(),
+            if a.shading == "samples" {
+                afm_core::render::Shading::Samples
+            } else {
+                afm_core::render::Shading::Points
+            },
+            |_| bar.inc(1),
+        )
         .context("rendering the synthetic frames failed")?;
     bar.finish_and_clear();
 

@@ -22,6 +22,7 @@ pub mod albedo;
 pub mod edges;
 pub mod init;
 pub mod lighting;
+pub mod low_frequency;
 pub mod ndf_fit;
 pub mod oracle;
 pub mod refine;
@@ -93,6 +94,16 @@ pub struct Params {
     /// keeps it: at 0.3 the demo's relit error rose from 17.7% to 19.6% and the
     /// diffuse-only patchwork did not improve, so it is off until the lighting is better).
     pub specular_min_gain: f32,
+    /// After each lighting solve, reshape the lighting by the order-2 spherical-harmonic
+    /// factor that best explains the diffuse-dominated points' observations with the
+    /// materials fixed ([`low_frequency`]; not in the paper). Off by default: measured at
+    /// 24x24 points and 96 frames, it lowers the diffuse-only patchwork's relit error from
+    /// 22.6% to 17.4% (diffuse albedo error 40% to 26%) but raises the demo's from 17.7% to
+    /// 23.3%, and it costs about 5 s per iteration there.
+    pub low_frequency_lighting: bool,
+    /// Observation rows of that correction at most (every seen point, frames evenly
+    /// thinned).
+    pub low_frequency_rows: usize,
     /// IRLS iterations of the robust albedo fit.
     pub albedo_irls: usize,
     /// Points with fewer valid observations are invalid (never seen well enough).
@@ -125,6 +136,8 @@ impl Default for Params {
             refine_sharpened: true,
             refine_observations: 160,
             specular_min_gain: 0.0,
+            low_frequency_lighting: false,
+            low_frequency_rows: 30000,
             albedo_irls: 4,
             min_observations: 8,
         }
@@ -285,6 +298,22 @@ fn percentile(mut v: Vec<f32>, q: f32) -> f32 {
     }
     v.sort_by(|a, b| a.total_cmp(b));
     v[((v.len() - 1) as f32 * q).round() as usize]
+}
+
+/// The valid observations `(frame, trace index)` of point `p`, every `stride`-th of them,
+/// offset by the point's rank `m` so that thinned points do not all keep the same frames.
+fn thinned_observations(
+    tr: &TraceSet,
+    p: usize,
+    m: usize,
+    stride: usize,
+) -> impl Iterator<Item = (usize, usize)> + '_ {
+    (0..tr.n_frames())
+        .map(move |f| (f, tr.index(p, f)))
+        .filter(|&(_, i)| tr.valid[i])
+        .enumerate()
+        .filter(move |(k, _)| (k + 1 + m).is_multiple_of(stride))
+        .map(|(_, fi)| fi)
 }
 
 /// The reconstruction driver.
@@ -545,7 +574,6 @@ impl<'a> Solver<'a> {
         iteration: usize,
     ) -> crate::Result<(CubeMap, Vec<lighting::LevelStats>)> {
         let tr = self.traces;
-        let nf = tr.n_frames();
         let weights = Self::lighting_weights(ck);
         let mut order: Vec<usize> = (0..ck.points.len()).filter(|&p| weights[p] > 0.0).collect();
         order.sort_by(|&a, &b| weights[b].total_cmp(&weights[a]).then(a.cmp(&b)));
@@ -565,16 +593,7 @@ impl<'a> Solver<'a> {
         let mut obs = Vec::new();
         for (m, &p) in order.iter().enumerate() {
             let rho_d = Vec3::from_array(ck.points[p].rho_d);
-            let mut k = 0usize;
-            for f in 0..nf {
-                let i = tr.index(p, f);
-                if !tr.valid[i] {
-                    continue;
-                }
-                k += 1;
-                if !(k + m).is_multiple_of(stride) {
-                    continue;
-                }
+            for (f, i) in thinned_observations(tr, p, m, stride) {
                 let n = tr.normal_world(p, f);
                 let v = tr.view_world(p, f);
                 let diffuse = match &prev {
@@ -620,6 +639,50 @@ impl<'a> Solver<'a> {
         // interpolation of the solved texels, and so does every later evaluation.
         let store = self.params.lighting_store_n.max(env.n);
         Ok((env.resampled(store), stats))
+    }
+
+    /// The checkpoint's lighting plus the [`low_frequency`] correction fitted to every seen
+    /// point's observations (frames evenly thinned to `low_frequency_rows` in all).
+    pub fn correct_low_frequency(
+        &self,
+        ck: &Checkpoint,
+    ) -> (CubeMap, low_frequency::CorrectionStats) {
+        let tr = self.traces;
+        let map = Self::lighting_map(ck);
+        let f0 = fresnel_dielectric(1.0, FRESNEL_IOR);
+        let shadow = ck.iteration > 0 || !ck.history.is_empty();
+        let seen: Vec<usize> = (0..ck.points.len())
+            .filter(|&p| ck.points[p].seen)
+            .collect();
+        let total: usize = seen.iter().map(|&p| tr.count_valid(p)).sum();
+        let stride = total.div_ceil(self.params.low_frequency_rows.max(1)).max(1);
+        low_frequency::correct(&map, 3, |env, basis| {
+            seen.par_iter()
+                .enumerate()
+                .flat_map_iter(|(m, &p)| {
+                    let mat = Self::material(&ck.points[p], shadow);
+                    // The diffuse share of the point's reflected energy (the complement of
+                    // eq. 16's w_s): the lighting solve already fits what the specular
+                    // points see.
+                    let sp = luminance(mat.rho_s) * f0;
+                    let d = luminance(mat.rho_d);
+                    let weight = if sp + d > 0.0 { d / (sp + d) } else { 0.0 };
+                    let mut out = Vec::new();
+                    if weight < 0.05 {
+                        return out;
+                    }
+                    for (f, i) in thinned_observations(tr, p, m, stride) {
+                        let (n, v) = (tr.normal_world(p, f), tr.view_world(p, f));
+                        out.push(low_frequency::CorrectionRow {
+                            response: basis.response(&mat, n, v),
+                            residual: tr.radiance[i] - Prefiltered::eval_one(env, &mat, n, v),
+                            weight,
+                        });
+                    }
+                    out
+                })
+                .collect()
+        })
     }
 
     /// Eq. 5 as mean squared residual over mean squared observation, on an evenly spaced
@@ -943,6 +1006,14 @@ impl<'a> Solver<'a> {
         let start = Self::lighting_map(ck);
         let (env, levels) = self.solve_lighting(ck, &start, Some(&start), it)?;
         self.set_lighting(ck, env);
+        if self.params.low_frequency_lighting {
+            let (env, lf) = self.correct_low_frequency(ck);
+            self.progress.message(&format!(
+                "  low-frequency lighting correction: {} rows, RMS residual {:.4} -> {:.4}",
+                lf.rows, lf.rms_before, lf.rms_after
+            ));
+            self.set_lighting(ck, env);
+        }
         stats.seconds_lighting = t.elapsed().as_secs_f64();
         stats.lighting_levels = levels;
         ck.iteration = it;
