@@ -6,18 +6,28 @@
 //!   given pose.
 //! * **Tracking**: Shi-Tomasi corners ([`shi_tomasi`]) inside the object's image (the mesh
 //!   rasterised at the current pose, eroded away from the silhouette), lifted onto the mesh
-//!   by casting each corner's exact ray at the triangles the rasteriser saw around it; then
-//!   per frame, pyramidal Lucas–Kanade ([`track_lk`], Bouguet's iteration, with a
-//!   forward-backward check) to the next frame, a robust pose by RANSAC (4-point samples,
-//!   each solved by LM from the constant-velocity prediction, scored by inliers) and LM on
-//!   the inliers; points that turn away, become occluded or are outliers are dropped, and
-//!   new corners are detected when fewer than [`RegisterOptions::min_points`] remain.
-//! * **Report**: per frame the tracked and inlier counts, RMS reprojection error and
-//!   re-detections ([`FrameReport`]); the poses are written as `object_to_world`.
+//!   by casting each corner's exact ray at the triangles the rasteriser saw around it. Every
+//!   lifted point is a *landmark* kept for the whole sequence (reference patch, the window of
+//!   surface points behind it, object position). Per frame: pyramidal Lucas–Kanade
+//!   ([`track_lk`], Bouguet's iteration, forward-backward check) from the previous frame,
+//!   then alignment to the landmark's *fixed* reference patch at the window the geometry
+//!   predicts (translation, affine correction, gain, offset, gain gradient); a robust pose by
+//!   RANSAC (4-point samples solved by LM from the constant-velocity prediction) and LM on the
+//!   inliers; landmarks that face the camera again are found by an NCC search around their
+//!   predicted position (refused when a second peak is nearly as good: repetitive texture);
+//!   new corners are lifted where fewer than [`RegisterOptions::min_points`] remain.
+//! * **Loop closure and adjustment**: when enough landmarks found again after a long absence
+//!   agree on a pose but not with the tracked one, every pose so far is adjusted jointly
+//!   (each landmark is its reference ray lifted onto the mesh at its reference frame's pose,
+//!   so no point unknowns) and every landmark re-lifted; the same adjustment runs over the
+//!   whole sequence at the end.
+//! * **Report**: per frame the tracked and inlier counts, RMS reprojection error,
+//!   re-detections, landmarks found again and loop closures ([`FrameReport`]); the poses are
+//!   written as `object_to_world`.
 //!
-//! Accuracy (synthetic textured sphere, 256x256, 1% noise, 2°/frame): 0.18° mean over 40
-//! frames; over a 360-frame 2-axis turn it drifts past ~120 frames and can lose track (see
-//! the ignored `registration_360_frames_two_axes_table` test and ARCHITECTURE.md).
+//! Accuracy (synthetic textured sphere, 256x256, 1% noise, 2°/frame): 360 frames about two
+//! axes, mean rotation error 0.17°, 0.08° at the last frame (the ignored
+//! `registration_360_frames_two_axes_table` test prints the table; ARCHITECTURE.md).
 //!
 //! Correspondence file (`afm-correspondences/1`), pixels with centres at `x + 0.5`, object
 //! points in the mesh's object space:
@@ -117,6 +127,15 @@ impl Pose {
 
     fn apply(&self, x: DVec3) -> DVec3 {
         self.r * x + self.t
+    }
+
+    /// The inverse transform (camera to object).
+    pub fn inverse(&self) -> Pose {
+        let rt = self.r.transpose();
+        Pose {
+            r: rt,
+            t: -(rt * self.t),
+        }
     }
 }
 
@@ -642,6 +661,201 @@ fn affine_refine(
 }
 
 // ---------------------------------------------------------------------------------------
+// Reference patches: a landmark's appearance where it was lifted
+
+/// The appearance of a landmark in its reference frame: the blurred level-0 image around
+/// the reference pixel, `(2 half + 1)^2` values at integer offsets, row-major.
+#[derive(Clone, Debug)]
+struct Patch {
+    half: i64,
+    vals: Vec<f64>,
+}
+
+impl Patch {
+    /// Samples `img` (pixel centres at `x + 0.5`) around `p`.
+    fn new(img: &GrayImage, p: DVec2, half: i64) -> Patch {
+        let sample = |q: DVec2| img.bilinear(q.x - 0.5, q.y - 0.5) as f64;
+        let n = (2 * half + 1) as usize;
+        let mut vals = Vec::with_capacity(n * n);
+        for dy in -half..=half {
+            for dx in -half..=half {
+                vals.push(sample(p + DVec2::new(dx as f64, dy as f64)));
+            }
+        }
+        Patch { half, vals }
+    }
+
+    fn offsets(&self) -> impl Iterator<Item = DVec2> + '_ {
+        let h = self.half;
+        (-h..=h).flat_map(move |dy| (-h..=h).map(move |dx| DVec2::new(dx as f64, dy as f64)))
+    }
+}
+
+/// Normalised cross-correlation of two equally long value lists (0 when either is flat).
+fn ncc(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len() as f64;
+    let (ma, mb) = (a.iter().sum::<f64>() / n, b.iter().sum::<f64>() / n);
+    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+    for (x, y) in a.iter().zip(b) {
+        let (x, y) = (x - ma, y - mb);
+        sab += x * y;
+        saa += x * x;
+        sbb += y * y;
+    }
+    if saa <= 1e-12 || sbb <= 1e-12 {
+        0.0
+    } else {
+        sab / (saa * sbb).sqrt()
+    }
+}
+
+/// Aligns a reference patch into `img`. `pred[k]` is where the geometry puts the surface
+/// point seen at window offset `k` of the reference (the landmark's window of surface points
+/// projected at the current pose estimate, shifted so that its centre is at the start
+/// position); the fit finds the translation `d` and affine correction `A` with
+/// `img(pred_k + d + A (pred_k - pred_c)) = (1 + a + g.w_k) patch(w_k) + b`, `pred_c` the
+/// centre. Gauss–Newton with the image's gradients at the warped positions; the gain, offset
+/// and gain gradient absorb the shading change of a surface turning under fixed light.
+/// Returns the centre's position and the NCC of the patch with the aligned window, or `None`
+/// when the fit diverges, moves more than `max_shift_px`, or the correction grows large.
+///
+/// Why the predicted window rather than an affine warp of the reference: the image of a
+/// curved surface is not an affine map of its image from another view, and fitting one moves
+/// the centre by about `H E[w^2] / 2` (`H` the map's second derivative): on a sphere of 95
+/// pixels' radius turned by 30 degrees that is 0.05 px for a 15x15 window, always behind the
+/// motion. Aligning to the *fixed* reference (instead of frame to frame, or to a reference
+/// renewed every few degrees) keeps that and every other small bias from accumulating over a
+/// landmark's lifetime; removing the curvature bias keeps it from accumulating over the lift
+/// generations, since each lift is made at a pose fitted to these positions.
+fn align_patch(
+    patch: &Patch,
+    img: &GrayImage,
+    pred: &[DVec2],
+    max_shift_px: f64,
+) -> Option<(DVec2, f64)> {
+    const N: usize = 10;
+    let sample = |q: DVec2| img.bilinear(q.x - 0.5, q.y - 0.5) as f64;
+    let c = pred[pred.len() / 2];
+    let mut x = [0.0f64; N];
+    let warp = |x: &[f64; N], p: DVec2| {
+        let r = p - c;
+        p + DVec2::new(x[0], x[1]) + DVec2::new(x[2] * r.x + x[3] * r.y, x[4] * r.x + x[5] * r.y)
+    };
+    let mut seen = vec![0.0; pred.len()];
+    for _ in 0..30 {
+        let mut hess = [0.0f64; N * N];
+        let mut b = [0.0f64; N];
+        for (((p, w), t), v) in pred
+            .iter()
+            .zip(patch.offsets())
+            .zip(&patch.vals)
+            .zip(&mut seen)
+        {
+            let q = warp(&x, *p);
+            let g = DVec2::new(
+                0.5 * (sample(q + DVec2::X) - sample(q - DVec2::X)),
+                0.5 * (sample(q + DVec2::Y) - sample(q - DVec2::Y)),
+            );
+            let r = *p - c;
+            let j = [
+                g.x,
+                g.y,
+                g.x * r.x,
+                g.x * r.y,
+                g.y * r.x,
+                g.y * r.y,
+                -t,
+                -1.0,
+                -t * w.x,
+                -t * w.y,
+            ];
+            *v = sample(q);
+            let e = (1.0 + x[6] + x[8] * w.x + x[9] * w.y) * t + x[7] - *v;
+            for a in 0..N {
+                b[a] += j[a] * e;
+                for bb in a..N {
+                    hess[a * N + bb] += j[a] * j[bb];
+                }
+            }
+        }
+        for a in 0..N {
+            for bb in 0..a {
+                hess[a * N + bb] = hess[bb * N + a];
+            }
+            hess[a * N + a] *= 1.0 + 1e-6;
+        }
+        let step = crate::linalg::cholesky_solve(&hess, &b, N)?;
+        for a in 0..N {
+            x[a] += step[a];
+        }
+        if x[2..6].iter().any(|v| v.abs() > 0.5)
+            || x[6].abs() > 0.5
+            || x[0].hypot(x[1]) > max_shift_px
+        {
+            return None;
+        }
+        if step[0].hypot(step[1]) < 0.001 {
+            break;
+        }
+    }
+    for (p, v) in pred.iter().zip(&mut seen) {
+        *v = sample(warp(&x, *p));
+    }
+    Some((c + DVec2::new(x[0], x[1]), ncc(&patch.vals, &seen)))
+}
+
+/// The integer shift `s` within `radius_px` that maximises the NCC of the patch, placed at
+/// the predicted window positions `pred` (see [`align_patch`]) moved by `s`, with `img`;
+/// returns the window moved by the best shift, that NCC and the NCC of the second-best
+/// peak (one nearly as good means a repetitive texture: the match is ambiguous). Used to find a landmark again after it was out of view, when the pose may have
+/// drifted by a few pixels' worth.
+fn search_patch(
+    patch: &Patch,
+    img: &GrayImage,
+    pred: &[DVec2],
+    radius_px: i64,
+) -> (Vec<DVec2>, f64, f64) {
+    let sample = |q: DVec2| img.bilinear(q.x - 0.5, q.y - 0.5) as f64;
+    let side = (2 * radius_px + 1) as usize;
+    let mut scores = Vec::with_capacity(side * side);
+    let mut seen = vec![0.0; pred.len()];
+    for sy in -radius_px..=radius_px {
+        for sx in -radius_px..=radius_px {
+            let s = DVec2::new(sx as f64, sy as f64);
+            for (v, p) in seen.iter_mut().zip(pred) {
+                *v = sample(*p + s);
+            }
+            scores.push((s, ncc(&patch.vals, &seen)));
+        }
+    }
+    // Peaks: shifts whose NCC is the largest of their 3x3 neighbourhood. Along an edge of the
+    // texture the NCC falls off slowly but has no second peak, so comparing peaks (not
+    // merely distant shifts) tells a repeated texture from an edge.
+    let at = |x: i64, y: i64| -> f64 {
+        if x.abs() > radius_px || y.abs() > radius_px {
+            f64::NEG_INFINITY
+        } else {
+            scores[((y + radius_px) * (2 * radius_px + 1) + x + radius_px) as usize].1
+        }
+    };
+    let mut peaks: Vec<(DVec2, f64)> = scores
+        .iter()
+        .copied()
+        .filter(|(s, v)| {
+            let (x, y) = (s.x as i64, s.y as i64);
+            (-1..=1).all(|dy| (-1..=1).all(|dx| (dx, dy) == (0, 0) || at(x + dx, y + dy) <= *v))
+        })
+        .collect();
+    peaks.sort_by(|a, b| b.1.total_cmp(&a.1));
+    let best = peaks
+        .first()
+        .copied()
+        .unwrap_or((DVec2::ZERO, f64::NEG_INFINITY));
+    let second = peaks.get(1).map_or(f64::NEG_INFINITY, |p| p.1);
+    (pred.iter().map(|p| *p + best.0).collect(), best.1, second)
+}
+
+// ---------------------------------------------------------------------------------------
 // The tracker
 
 /// Options of [`register_sequence`].
@@ -649,9 +863,9 @@ fn affine_refine(
 pub struct RegisterOptions {
     /// Most points tracked at once.
     pub max_points: usize,
-    /// Re-detect corners when fewer than this many points survive a frame.
+    /// Lift new corners when fewer than this many points survive a frame.
     pub min_points: usize,
-    /// Lucas–Kanade window half-size (pixels at each level).
+    /// Lucas–Kanade window half-size (pixels at each level), also the reference patch's.
     pub window_half: i64,
     /// Pyramid levels.
     pub levels: usize,
@@ -668,10 +882,27 @@ pub struct RegisterOptions {
     /// Smallest cosine between a point's normal and its view direction: grazing points
     /// track worst (foreshortening changes fastest there) and bias the pose most.
     pub min_cos: f64,
+    /// Smallest cosine at which a corner is *lifted*: a pixel's error moves the lifted point
+    /// by `1 / cos` along the surface, so new points are taken where the surface faces the
+    /// camera, and tracked from there down to `min_cos`.
+    pub lift_min_cos: f64,
     /// Points whose residual exceeds 3x the median (but at least this, pixels) are dropped.
     pub prune_px: f64,
-    /// Degrees the view may turn before a point's reference appearance is renewed.
-    pub refresh_deg: f64,
+    /// How far (pixels) around its predicted position a landmark that comes back into view
+    /// is searched for.
+    pub reacquire_radius_px: i64,
+    /// Smallest NCC between a landmark's reference patch and its aligned window.
+    pub min_ncc: f64,
+    /// Levenberg–Marquardt iterations of each adjustment of all poses (loop closures and
+    /// the final one; 0: keep the tracker's poses).
+    pub bundle_iterations: usize,
+    /// Fewest frames between two loop closures.
+    pub closure_interval: usize,
+    /// A loop is closed when the anchors' median residual at the tracked pose exceeds this,
+    /// pixels.
+    pub closure_px: f64,
+    /// Huber scale of the final adjustment, pixels.
+    pub bundle_huber_px: f64,
     /// Seed of the RANSAC sampling.
     pub seed: u64,
 }
@@ -689,8 +920,14 @@ impl Default for RegisterOptions {
             erode_px: 9,
             min_distance_px: 5.0,
             min_cos: 0.7,
+            lift_min_cos: 0.8,
             prune_px: 0.5,
-            refresh_deg: 10.0,
+            reacquire_radius_px: 8,
+            min_ncc: 0.9,
+            bundle_iterations: 10,
+            closure_interval: 10,
+            closure_px: 0.5,
+            bundle_huber_px: 1.0,
             seed: 7,
         }
     }
@@ -706,8 +943,13 @@ pub struct FrameReport {
     pub inliers: usize,
     /// RMS reprojection error of the inliers, pixels.
     pub rms_px: f64,
-    /// Corners added after this frame's pose.
+    /// Corners lifted after this frame's pose.
     pub added: usize,
+    /// Landmarks lifted in earlier frames found again in this one.
+    pub reacquired: usize,
+    /// Whether a loop was closed at this frame (landmarks of an earlier stretch found
+    /// again, every pose so far adjusted).
+    pub loop_closed: bool,
     /// Rotation from the previous frame's pose, degrees.
     pub step_deg: f64,
 }
@@ -718,6 +960,14 @@ pub struct Registration {
     /// `object_to_world` per frame.
     pub poses: Vec<Mat4>,
     pub reports: Vec<FrameReport>,
+    /// Surface points lifted onto the mesh (object space), for the whole sequence.
+    pub landmarks: usize,
+    /// Landmark observations recorded by the tracker (inputs of the final adjustment).
+    pub observations: usize,
+    /// The adjustments made at loop closures, in order.
+    pub closures: Vec<BundleReport>,
+    /// The final adjustment, when run.
+    pub bundle: Option<BundleReport>,
 }
 
 impl Registration {
@@ -728,30 +978,70 @@ impl Registration {
         let worst = self.reports.iter().map(|r| r.rms_px).fold(0.0, f64::max);
         let total: f64 = self.reports.iter().map(|r| r.step_deg).sum();
         json!({
-            "method": "PnP first frame; pyramidal Lucas-Kanade on Shi-Tomasi corners lifted onto the mesh; RANSAC + LM per frame",
+            "method": "PnP first frame; pyramidal Lucas-Kanade on Shi-Tomasi corners lifted onto the mesh, aligned to each landmark's reference patch at the window the geometry predicts; persistent landmarks found again when they come back into view; RANSAC + LM per frame; loop closures and a final adjustment of all poses",
             "frames": self.reports.len(),
             "mean_rms_px": mean_rms,
             "worst_rms_px": worst,
             "min_inliers": self.reports.iter().map(|r| r.inliers).min().unwrap_or(0),
             "redetections": self.reports.iter().filter(|r| r.added > 0).count(),
+            "reacquired": self.reports.iter().map(|r| r.reacquired).sum::<usize>(),
+            "landmarks": self.landmarks,
+            "loop_closures": self.closures.len(),
+            "observations": self.observations,
+            "adjustment": self.bundle.map(|b| json!({
+                "observations": b.observations,
+                "rms_before_px": b.rms_before_px,
+                "rms_after_px": b.rms_after_px,
+                "outlier_share": b.outlier_share,
+                "iterations": b.iterations,
+            })),
             "total_rotation_deg": total,
-            "drift_note": "drift cannot be measured without ground truth; it grows with each re-detection (points lifted at an estimated pose)",
+            "drift_note": "drift cannot be measured without ground truth; between loop closures it grows with each lift at an estimated pose, and each closure (landmarks of an earlier stretch found again) and the final adjustment spread it out",
         })
     }
 }
 
-/// A tracked surface point.
-#[derive(Clone, Copy, Debug)]
-struct Track {
-    px: DVec2,
+/// A surface point lifted onto the mesh, kept for the whole registration.
+#[derive(Clone, Debug)]
+struct Landmark {
     object: DVec3,
     normal: DVec3,
-    /// Frame where the point was detected, and its position there: each frame's position is
-    /// re-aligned to that first appearance, so that tracking errors do not accumulate.
-    ref_frame: usize,
+    /// Appearance at the reference pixel `ref_px` of the frame it was lifted in, seen at
+    /// the pose estimated then; every later position is aligned to it.
+    patch: Patch,
+    /// The object points seen through the reference window (row-major, centre in the
+    /// middle): where the geometry says each template pixel is in another view.
+    surface: Vec<DVec3>,
     ref_px: DVec2,
-    /// The pose's rotation at the reference frame.
-    ref_rot: DMat3,
+    ref_frame: usize,
+    /// The facet the reference ray hit, as a plane (a point of it is `surface`'s centre at
+    /// lift time): the final adjustment re-lifts the reference ray onto it at refined poses.
+    facet_point: DVec3,
+    facet_normal: DVec3,
+    /// The last frame it was measured in.
+    last_seen: usize,
+    /// Found again after a long absence and not yet part of a loop closure.
+    anchor: bool,
+    /// Position in the current frame while tracked.
+    live: Option<DVec2>,
+    /// Times it was found but rejected (outlier, bad match); retired after a few.
+    strikes: u32,
+}
+
+impl Landmark {
+    /// The landmark as the adjustment sees it.
+    fn ray(&self, k: &Pinhole) -> LandmarkRay {
+        LandmarkRay {
+            ref_frame: self.ref_frame,
+            ray: DVec3::new(
+                (self.ref_px.x - k.cx) / k.fx,
+                (self.ref_px.y - k.cy) / k.fy,
+                1.0,
+            ),
+            facet_point: self.facet_point,
+            facet_normal: self.facet_normal,
+        }
+    }
 }
 
 fn ray_triangle(o: DVec3, d: DVec3, a: DVec3, b: DVec3, c: DVec3) -> Option<(f64, f64, f64)> {
@@ -787,85 +1077,143 @@ impl Scene<'_> {
         (self.cam_from_world.inverse() * pose.to_mat4()).as_mat4()
     }
 
-    /// Lifts `pixels` onto the mesh at `pose`; returns the tracks of those that hit the
-    /// surface inside the eroded object region facing the camera.
+    /// Lifts pixel `p` onto the mesh at `pose`: the object point and normal where its ray
+    /// first hits a triangle the rasteriser saw around it.
     fn lift(
         &self,
         pose: &Pose,
-        pixels: &[DVec2],
+        p: DVec2,
         gbuf: &afm_core::raster::GBuffer,
-        frame: usize,
-    ) -> Vec<Track> {
+    ) -> Option<(DVec3, DVec3)> {
+        self.lift_facet(pose, p, gbuf).map(|(x, n, _)| (x, n))
+    }
+
+    /// [`lift`](Self::lift) and the normal of the facet hit.
+    fn lift_facet(
+        &self,
+        pose: &Pose,
+        p: DVec2,
+        gbuf: &afm_core::raster::GBuffer,
+    ) -> Option<(DVec3, DVec3, DVec3)> {
         let (w, h) = (gbuf.width as i64, gbuf.height as i64);
-        let pose_inv = Pose {
-            r: pose.r.transpose(),
-            t: -(pose.r.transpose() * pose.t),
-        };
-        let mut out = Vec::new();
-        for &p in pixels {
-            // The ray in object space.
-            let dc = DVec3::new(
-                (p.x - self.k.cx) / self.k.fx,
-                (p.y - self.k.cy) / self.k.fy,
-                1.0,
-            )
-            .normalize();
-            let o = pose_inv.t;
-            let d = pose_inv.r * dc;
-            let (ix, iy) = (p.x.floor() as i64, p.y.floor() as i64);
-            let mut best: Option<(f64, DVec3, DVec3)> = None;
-            for dy in -1..=1 {
-                for dx in -1..=1 {
-                    let (x, y) = (ix + dx, iy + dy);
-                    if x < 0 || y < 0 || x >= w || y >= h {
-                        continue;
-                    }
-                    let tri = gbuf.triangle[gbuf.sample_index(x as u32, y as u32)];
-                    if tri == u32::MAX {
-                        continue;
-                    }
-                    let idx = self.mesh.indices[tri as usize].map(|i| i as usize);
-                    let v = idx.map(|i| self.mesh.positions[i].as_dvec3());
-                    if let Some((t, u, vv)) = ray_triangle(o, d, v[0], v[1], v[2]) {
-                        if best.is_none_or(|b| t < b.0) {
-                            let nrm = idx.map(|i| self.mesh.normals[i].as_dvec3());
-                            let n =
-                                (nrm[0] * (1.0 - u - vv) + nrm[1] * u + nrm[2] * vv).normalize();
-                            best = Some((t, o + d * t, n));
-                        }
+        let pose_inv = pose.inverse();
+        let dc = DVec3::new(
+            (p.x - self.k.cx) / self.k.fx,
+            (p.y - self.k.cy) / self.k.fy,
+            1.0,
+        )
+        .normalize();
+        let o = pose_inv.t;
+        let d = pose_inv.r * dc;
+        let (ix, iy) = (p.x.floor() as i64, p.y.floor() as i64);
+        let mut best: Option<(f64, DVec3, DVec3, DVec3)> = None;
+        for dy in -1..=1 {
+            for dx in -1..=1 {
+                let (x, y) = (ix + dx, iy + dy);
+                if x < 0 || y < 0 || x >= w || y >= h {
+                    continue;
+                }
+                let tri = gbuf.triangle[gbuf.sample_index(x as u32, y as u32)];
+                if tri == u32::MAX {
+                    continue;
+                }
+                let idx = self.mesh.indices[tri as usize].map(|i| i as usize);
+                let v = idx.map(|i| self.mesh.positions[i].as_dvec3());
+                if let Some((t, u, vv)) = ray_triangle(o, d, v[0], v[1], v[2]) {
+                    if best.is_none_or(|b| t < b.0) {
+                        let nrm = idx.map(|i| self.mesh.normals[i].as_dvec3());
+                        let n = (nrm[0] * (1.0 - u - vv) + nrm[1] * u + nrm[2] * vv).normalize();
+                        let facet = (v[1] - v[0]).cross(v[2] - v[0]).normalize();
+                        best = Some((t, o + d * t, n, facet));
                     }
                 }
             }
-            if let Some((_, x, n)) = best {
-                out.push(Track {
-                    px: p,
-                    object: x,
-                    normal: n,
-                    ref_frame: frame,
-                    ref_px: p,
-                    ref_rot: pose.r,
-                });
+        }
+        best.map(|(_, x, n, facet)| (x, n, facet))
+    }
+
+    /// Cosine between the surface normal and the direction to the camera at `pose`.
+    fn facing(&self, pose: &Pose, object: DVec3, normal: DVec3) -> f64 {
+        let pc = pose.apply(object);
+        (pose.r * normal).dot(-pc.normalize())
+    }
+
+    /// Where `l` is seen at `pose` when it faces the camera and is not occluded.
+    fn visible(
+        &self,
+        pose: &Pose,
+        object: DVec3,
+        normal: DVec3,
+        gbuf: &afm_core::raster::GBuffer,
+    ) -> Option<DVec2> {
+        if self.facing(pose, object, normal) < self.min_cos {
+            return None;
+        }
+        let pc = pose.apply(object);
+        let px = self.k.project(pc)?;
+        let (x, y) = (px.x.floor() as i64, px.y.floor() as i64);
+        if x < 0 || y < 0 || x >= gbuf.width as i64 || y >= gbuf.height as i64 {
+            return None;
+        }
+        let depth = gbuf.depth[gbuf.sample_index(x as u32, y as u32)] as f64;
+        (depth.is_finite() && (pc.z - depth).abs() < 0.02 * pc.z).then_some(px)
+    }
+
+    /// Where the landmark's window of surface points is seen at `pose`, moved so that its
+    /// centre is at `centre` when given; `None` when a point falls behind the camera.
+    fn predicted_window(
+        &self,
+        l: &Landmark,
+        pose: &Pose,
+        centre: Option<DVec2>,
+    ) -> Option<Vec<DVec2>> {
+        let mut v: Vec<DVec2> = l
+            .surface
+            .iter()
+            .map(|x| self.k.project(pose.apply(*x)))
+            .collect::<Option<_>>()?;
+        if let Some(c) = centre {
+            let s = c - v[v.len() / 2];
+            v.iter_mut().for_each(|p| *p += s);
+        }
+        Some(v)
+    }
+
+    /// The object points seen through the window of pixels around `p` at `pose` (the mesh
+    /// where the rays hit it, the tangent plane at `x, n` where they miss).
+    fn surface_window(
+        &self,
+        pose: &Pose,
+        p: DVec2,
+        x: DVec3,
+        n: DVec3,
+        half: i64,
+        gbuf: &afm_core::raster::GBuffer,
+    ) -> Vec<DVec3> {
+        let k = &self.k;
+        let inv = pose.inverse();
+        let mut out = Vec::with_capacity(((2 * half + 1) * (2 * half + 1)) as usize);
+        for dy in -half..=half {
+            for dx in -half..=half {
+                let u = p + DVec2::new(dx as f64, dy as f64);
+                let hit = if (dx, dy) == (0, 0) {
+                    Some(x)
+                } else {
+                    self.lift(pose, u, gbuf).map(|(y, _)| y)
+                };
+                out.push(hit.unwrap_or_else(|| {
+                    let d = inv.r * DVec3::new((u.x - k.cx) / k.fx, (u.y - k.cy) / k.fy, 1.0);
+                    let den = n.dot(d);
+                    let s = if den.abs() > 1e-9 {
+                        n.dot(x - inv.t) / den
+                    } else {
+                        0.0
+                    };
+                    inv.t + d * s
+                }));
             }
         }
         out
-    }
-
-    /// Whether the track's surface point faces the camera and is not occluded at `pose`.
-    fn visible(&self, pose: &Pose, t: &Track, gbuf: &afm_core::raster::GBuffer) -> bool {
-        let pc = pose.apply(t.object);
-        let n = pose.r * t.normal;
-        if n.dot(-pc.normalize()) < self.min_cos {
-            return false;
-        }
-        let Some(px) = self.k.project(pc) else {
-            return false;
-        };
-        let (x, y) = (px.x.floor() as i64, px.y.floor() as i64);
-        if x < 0 || y < 0 || x >= gbuf.width as i64 || y >= gbuf.height as i64 {
-            return false;
-        }
-        let depth = gbuf.depth[gbuf.sample_index(x as u32, y as u32)] as f64;
-        depth.is_finite() && (pc.z - depth).abs() < 0.02 * pc.z
     }
 
     fn object_mask(&self, gbuf: &afm_core::raster::GBuffer, erode: u32) -> Vec<bool> {
@@ -883,7 +1231,10 @@ impl Scene<'_> {
     }
 }
 
-fn ransac_pose(
+/// Robust pose: RANSAC over 4-point LM solves from `prior` scored by their inliers, then LM
+/// on the inliers; then points beyond 3x the median residual (at least `prune_px`) are
+/// dropped and the pose refined once more. Returns the pose and the inlier flags.
+fn robust_pose(
     k: &Pinhole,
     prior: &Pose,
     pts: &[(DVec2, DVec3)],
@@ -893,11 +1244,17 @@ fn ransac_pose(
     if pts.len() < 6 {
         return None;
     }
-    let inliers_of = |pose: &Pose| -> Vec<bool> {
+    let residuals = |pose: &Pose| -> Vec<f64> {
         let mut r = vec![0.0; 2 * pts.len()];
         reprojection(k, pose, pts, &mut r);
         (0..pts.len())
-            .map(|i| (r[2 * i] * r[2 * i] + r[2 * i + 1] * r[2 * i + 1]).sqrt() < opts.inlier_px)
+            .map(|i| r[2 * i].hypot(r[2 * i + 1]))
+            .collect()
+    };
+    let inliers_of = |pose: &Pose| -> Vec<bool> {
+        residuals(pose)
+            .iter()
+            .map(|r| *r < opts.inlier_px)
             .collect()
     };
     let count = |v: &[bool]| v.iter().filter(|b| **b).count();
@@ -919,26 +1276,65 @@ fn ransac_pose(
             best_pose = pose;
         }
     }
-    for _ in 0..3 {
-        let sub: Vec<(DVec2, DVec3)> = pts
-            .iter()
-            .zip(&best)
+    let subset = |flags: &[bool]| -> Vec<(DVec2, DVec3)> {
+        pts.iter()
+            .zip(flags)
             .filter(|(_, b)| **b)
             .map(|(p, _)| *p)
-            .collect();
+            .collect()
+    };
+    for _ in 0..3 {
+        let sub = subset(&best);
         if sub.len() < 6 {
             return None;
         }
-        let (pose, _) = refine_pose(k, &best_pose, &sub, 50);
-        best_pose = pose;
-        best = inliers_of(&pose);
+        best_pose = refine_pose(k, &best_pose, &sub, 50).0;
+        best = inliers_of(&best_pose);
     }
-    (count(&best) >= 6).then_some((best_pose, best))
+    // Prune beyond 3x the median residual (at least `prune_px`): tracks slowly slipping
+    // off their surface point would otherwise stay inliers and pull the pose.
+    let res = residuals(&best_pose);
+    let mut sorted: Vec<f64> = res
+        .iter()
+        .zip(&best)
+        .filter(|(_, b)| **b)
+        .map(|(r, _)| *r)
+        .collect();
+    sorted.sort_by(f64::total_cmp);
+    let median = sorted.get(sorted.len() / 2).copied().unwrap_or(0.0);
+    let cut = (3.0 * median).max(opts.prune_px).min(opts.inlier_px);
+    let pruned: Vec<bool> = best.iter().zip(&res).map(|(b, r)| *b && *r < cut).collect();
+    let sub = subset(&pruned);
+    if sub.len() < 6 {
+        return Some((best_pose, best));
+    }
+    Some((refine_pose(k, &best_pose, &sub, 30).0, pruned))
 }
+
+/// Fewest landmarks found again after a long absence that must agree on a pose before they
+/// close a loop (a few could be false matches on a repetitive texture).
+const MIN_ANCHORS: usize = 8;
+
+/// A landmark found again after at least this many frames out of sight is an *anchor*: its
+/// object position comes from an earlier, independent stretch of the track.
+const ANCHOR_GAP_FRAMES: usize = 15;
 
 /// Tracks the object through `n_frames` frames (`frame(i)` gives frame `i` as gray values,
 /// perceptually encoded for best results) from the known `first` object-to-world pose of
-/// frame 0. `progress(i, object_to_world)` is called after each frame.
+/// frame 0. `progress(i, object_to_world)` is called after each frame with the tracker's
+/// pose; the poses returned are those of the final adjustment.
+///
+/// Every lifted point is a *landmark* kept for the whole sequence: its reference patch and
+/// pixel, the window of surface points behind that patch, and its object position. Per
+/// frame: live landmarks are tracked by pyramidal LK from the previous frame and then aligned
+/// to their reference patch at the window the geometry predicts ([`align_patch`]); the pose
+/// is a RANSAC + LM fit; landmarks that face the camera again are searched for around their
+/// predicted position (NCC over a few pixels, then the alignment); corners are lifted where
+/// too few points remain. On a rotating object every surface region comes back: when at
+/// least [`MIN_ANCHORS`] landmarks are found again after a long absence, agree on a pose
+/// among themselves and disagree with the tracked one, the loop is closed by adjusting every
+/// pose so far ([`bundle_adjust`]) and re-lifting every landmark at its refined reference
+/// pose; the same adjustment runs once more over the whole sequence at the end.
 pub fn register_sequence(
     camera: &Camera,
     mesh: &Mesh,
@@ -955,213 +1351,605 @@ pub fn register_sequence(
         mesh,
         cam_from_world: camera.camera_to_world.as_dmat4().inverse(),
     };
+    let (w, h) = (camera.width, camera.height);
     let mut rng = afm_core::synth::Rng::new(opts.seed);
     let mut pose = Pose::from_mat4(scene.cam_from_world * first.as_dmat4());
     let mut prev_pose = pose;
-    let img0 = frame(0)?;
-    if (img0.width, img0.height) != (camera.width, camera.height) {
-        return Err(Error::Invalid(format!(
-            "frame 0 is {}x{} but the camera is {}x{}",
-            img0.width, img0.height, camera.width, camera.height
-        )));
-    }
-    let mut pyr = Pyramid::new(&img0, opts.levels);
-    let mut refs: std::collections::HashMap<usize, GrayImage> = std::collections::HashMap::new();
-    refs.insert(0, pyr.levels[0].clone());
-    let gbuf = rasterize(mesh, scene.object_to_world(&pose), camera, 1);
-    let mask = scene.object_mask(&gbuf, opts.erode_px);
-    let w = camera.width;
-    let corners = shi_tomasi(
-        &img0,
-        opts.max_points,
-        0.01,
-        opts.min_distance_px,
-        |x, y| mask[(y * w + x) as usize],
-        &[],
-    );
-    let mut tracks: Vec<Track> = scene
-        .lift(&pose, &corners, &gbuf, 0)
-        .into_iter()
-        .filter(|t| scene.visible(&pose, t, &gbuf))
-        .collect();
-    if tracks.len() < 6 {
-        return Err(Error::Solve(format!(
-            "frame 0: only {} trackable corners on the object at the first pose (is the pose right, the object textured?)",
-            tracks.len()
-        )));
-    }
-    let mut poses = vec![scene.object_to_world(&pose)];
-    let mut reports = vec![FrameReport {
-        frame: 0,
-        tracked: tracks.len(),
-        inliers: tracks.len(),
-        rms_px: 0.0,
-        added: tracks.len(),
-        step_deg: 0.0,
-    }];
-    progress(0, poses[0]);
-    for f in 1..n_frames {
-        let img = frame(f)?;
-        if (img.width, img.height) != (camera.width, camera.height) {
+    let check_size = |f: usize, img: &GrayImage| -> Result<()> {
+        if (img.width, img.height) != (w, h) {
             return Err(Error::Invalid(format!(
-                "frame {f} is {}x{} but the camera is {}x{}",
-                img.width, img.height, camera.width, camera.height
+                "frame {f} is {}x{} but the camera is {w}x{h}",
+                img.width, img.height
             )));
         }
+        Ok(())
+    };
+    let in_mask = |mask: &[bool], q: DVec2| {
+        let (x, y) = (q.x.floor() as i64, q.y.floor() as i64);
+        x >= 0 && y >= 0 && x < w as i64 && y < h as i64 && mask[(y * w as i64 + x) as usize]
+    };
+    let img0 = frame(0)?;
+    check_size(0, &img0)?;
+    let mut pyr = Pyramid::new(&img0, opts.levels);
+    let gbuf = rasterize(mesh, scene.object_to_world(&pose), camera, 1);
+    let mask = scene.object_mask(&gbuf, opts.erode_px);
+    let mut landmarks: Vec<Landmark> = Vec::new();
+    let added = lift_corners(
+        &scene,
+        &pose,
+        0,
+        &pyr.levels[0],
+        &img0,
+        &gbuf,
+        &mask,
+        opts,
+        opts.max_points,
+        &mut landmarks,
+    );
+    if added < 6 {
+        return Err(Error::Solve(format!(
+            "frame 0: only {added} trackable corners on the object at the first pose (is the pose right, the object textured?)"
+        )));
+    }
+    let mut cam_poses = vec![pose];
+    let mut observations: Vec<Observation> = Vec::new();
+    let mut closures: Vec<BundleReport> = Vec::new();
+    let mut last_closure = 0;
+    let mut reports = vec![FrameReport {
+        frame: 0,
+        tracked: added,
+        inliers: added,
+        rms_px: 0.0,
+        added,
+        reacquired: 0,
+        loop_closed: false,
+        step_deg: 0.0,
+    }];
+    progress(0, scene.object_to_world(&pose));
+    for f in 1..n_frames {
+        let img = frame(f)?;
+        check_size(f, &img)?;
         let next = Pyramid::new(&img, opts.levels);
+        let level0 = &next.levels[0];
         // Constant-velocity prediction of the pose and of each point's displacement.
         let vel_r = pose.r * prev_pose.r.transpose();
         let predicted = Pose {
             r: nearest_rotation(vel_r * pose.r),
             t: pose.t + (pose.t - prev_pose.t),
         };
-        let mut moved: Vec<(DVec2, Track)> = Vec::new();
-        for t in &tracks {
+        // 1. Track the live landmarks, each re-aligned to its reference patch.
+        let mut measured: Vec<(usize, DVec2)> = Vec::new();
+        for (i, l) in landmarks.iter_mut().enumerate() {
+            let Some(p) = l.live.take() else { continue };
             let guess = k
-                .project(predicted.apply(t.object))
-                .map_or(DVec2::ZERO, |q| q - t.px);
-            let Some(q) = track_lk(&pyr, &next, t.px, guess, opts.window_half) else {
+                .project(predicted.apply(l.object))
+                .map_or(DVec2::ZERO, |q| q - p);
+            let Some(q) = track_lk(&pyr, &next, p, guess, opts.window_half) else {
                 continue;
             };
-            let Some(back) = track_lk(&next, &pyr, q, t.px - q, opts.window_half) else {
+            let Some(back) = track_lk(&next, &pyr, q, p - q, opts.window_half) else {
                 continue;
             };
-            if (back - t.px).length() > opts.fb_px {
+            if (back - p).length() > opts.fb_px {
                 continue;
             }
-            // Re-align to the point's first appearance (affine + gain absorb the change of
-            // view); a point that no longer matches it is dropped.
-            let q = match refs.get(&t.ref_frame) {
-                Some(r) if t.ref_frame + 1 < f => {
-                    match affine_refine(
-                        r,
-                        &next.levels[0],
-                        t.ref_px,
-                        q - t.ref_px,
-                        opts.window_half,
-                    ) {
-                        Some(d) if (t.ref_px + d - q).length() < 0.75 => t.ref_px + d,
-                        _ => continue,
-                    }
-                }
-                _ => q,
+            let Some(pred) = scene.predicted_window(l, &predicted, Some(q)) else {
+                continue;
             };
-            moved.push((q, *t));
+            match align_patch(&l.patch, level0, &pred, 0.75) {
+                Some((q, s)) if s >= opts.min_ncc => measured.push((i, q)),
+                _ => l.strikes += 1,
+            }
         }
-        let corr: Vec<(DVec2, DVec3)> = moved.iter().map(|(q, t)| (*q, t.object)).collect();
-        let (new_pose, inl) =
-            ransac_pose(&k, &predicted, &corr, opts, &mut rng).ok_or_else(|| {
+        let tracked = measured.len();
+        let fit = |measured: &[(usize, DVec2)],
+                   landmarks: &[Landmark],
+                   prior: &Pose,
+                   rng: &mut afm_core::synth::Rng| {
+            let corr: Vec<(DVec2, DVec3)> = measured
+                .iter()
+                .map(|(i, q)| (*q, landmarks[*i].object))
+                .collect();
+            robust_pose(&k, prior, &corr, opts, rng)
+        };
+        let (mut new_pose, mut inl) =
+            fit(&measured, &landmarks, &predicted, &mut rng).ok_or_else(|| {
                 Error::Solve(format!(
-                    "frame {f}: tracking lost ({} of {} points tracked, too few agree on a pose)",
-                    moved.len(),
-                    tracks.len()
+                    "frame {f}: tracking lost ({tracked} points tracked, too few agree on a pose)"
                 ))
             })?;
-        // Prune beyond 3x the median residual (at least `prune_px`): tracks slowly slipping
-        // off their surface point would otherwise stay inliers and pull the pose.
-        let mut all_res = vec![0.0; 2 * corr.len()];
-        reprojection(&k, &new_pose, &corr, &mut all_res);
-        let norms: Vec<f64> = (0..corr.len())
-            .map(|i| all_res[2 * i].hypot(all_res[2 * i + 1]))
-            .collect();
-        let mut sorted: Vec<f64> = norms
-            .iter()
-            .zip(&inl)
-            .filter(|(_, b)| **b)
-            .map(|(r, _)| *r)
-            .collect();
-        sorted.sort_by(f64::total_cmp);
-        let median = sorted.get(sorted.len() / 2).copied().unwrap_or(0.0);
-        let cut = (3.0 * median).max(opts.prune_px).min(opts.inlier_px);
-        let inl: Vec<bool> = inl
-            .iter()
-            .zip(&norms)
-            .map(|(b, r)| *b && *r < cut)
-            .collect();
-        let inlier_corr: Vec<(DVec2, DVec3)> = corr
-            .iter()
-            .zip(&inl)
-            .filter(|(_, b)| **b)
-            .map(|(c, _)| *c)
-            .collect();
-        let new_pose = if inlier_corr.len() >= 6 {
-            refine_pose(&k, &new_pose, &inlier_corr, 30).0
-        } else {
-            new_pose
-        };
-        let mut res = vec![0.0; 2 * inlier_corr.len()];
-        reprojection(&k, &new_pose, &inlier_corr, &mut res);
-        let rms = (res.iter().map(|e| e * e).sum::<f64>() / inlier_corr.len().max(1) as f64).sqrt();
-        let gbuf = rasterize(mesh, scene.object_to_world(&new_pose), camera, 1);
-        tracks = moved
-            .iter()
-            .zip(&inl)
-            .filter(|(_, b)| **b)
-            .map(|((q, t), _)| Track { px: *q, ..*t })
-            .filter(|t| scene.visible(&new_pose, t, &gbuf))
-            .collect();
-        // Refresh the reference appearance of points seen from a view turned by more than
-        // `refresh_deg` since: the 2D template moves on, the lifted 3D point stays.
-        let mut refreshed = false;
-        for t in &mut tracks {
-            if rotation_angle_deg(t.ref_rot, new_pose.r) > opts.refresh_deg {
-                t.ref_frame = f;
-                t.ref_px = t.px;
-                t.ref_rot = new_pose.r;
-                refreshed = true;
+        let mut gbuf = rasterize(mesh, scene.object_to_world(&new_pose), camera, 1);
+        let mut mask = scene.object_mask(&gbuf, opts.erode_px);
+        // 2. Find landmarks again that face the camera at this pose, the earliest lifted
+        //    first, up to `max_points` live (at least a quarter of it).
+        let live_px: Vec<DVec2> = measured.iter().map(|(_, q)| *q).collect();
+        let measured_set: std::collections::HashSet<usize> =
+            measured.iter().map(|(i, _)| *i).collect();
+        let d2 = opts.min_distance_px * opts.min_distance_px;
+        let mut cands: Vec<(usize, DVec2)> = Vec::new();
+        for (i, l) in landmarks.iter_mut().enumerate() {
+            if measured_set.contains(&i) {
+                continue;
+            }
+            match scene.visible(&new_pose, l.object, l.normal, &gbuf) {
+                // Out of view: the next time it comes back it gets fresh tries.
+                None => l.strikes = 0,
+                Some(q) => {
+                    if l.strikes < 3
+                        && in_mask(&mask, q)
+                        && !live_px.iter().any(|p| (*p - q).length_squared() < d2)
+                    {
+                        cands.push((i, q));
+                    }
+                }
             }
         }
-        if refreshed {
-            refs.insert(f, next.levels[0].clone());
+        cands.sort_by_key(|(i, _)| (landmarks[*i].ref_frame, *i));
+        let mut found: Vec<(usize, DVec2)> = Vec::new();
+        let budget = opts
+            .max_points
+            .saturating_sub(measured.len())
+            .max(opts.max_points / 4);
+        for (i, q0) in cands {
+            if found.len() >= budget {
+                break;
+            }
+            if found.iter().any(|(_, p)| (*p - q0).length_squared() < d2) {
+                continue;
+            }
+            let l = &landmarks[i];
+            let Some(pred) = scene.predicted_window(l, &new_pose, None) else {
+                continue;
+            };
+            let (pred, s, second) = search_patch(&l.patch, level0, &pred, opts.reacquire_radius_px);
+            if s < opts.min_ncc - 0.1 || second > s - 0.1 {
+                continue;
+            }
+            match align_patch(&l.patch, level0, &pred, 1.5) {
+                Some((q, s)) if s >= opts.min_ncc && in_mask(&mask, q) => {
+                    if f - l.last_seen >= ANCHOR_GAP_FRAMES {
+                        landmarks[i].anchor = true;
+                    }
+                    found.push((i, q));
+                }
+                _ => landmarks[i].strikes += 1,
+            }
         }
-        // Windows must stay off the silhouette (the background does not move with the object).
-        let mask = scene.object_mask(&gbuf, opts.erode_px);
-        tracks.retain(|t| {
-            let (x, y) = (t.px.x.floor() as i64, t.px.y.floor() as i64);
-            x >= 0
-                && y >= 0
-                && x < w as i64
-                && y < camera.height as i64
-                && mask[(y * w as i64 + x) as usize]
-        });
-        let mut added = 0;
-        if tracks.len() < opts.min_points {
-            let have: Vec<DVec2> = tracks.iter().map(|t| t.px).collect();
-            let want = opts.max_points.saturating_sub(tracks.len());
-            let corners = shi_tomasi(
-                &img,
-                want,
-                0.01,
-                opts.min_distance_px,
-                |x, y| mask[(y * w + x) as usize],
-                &have,
-            );
-            let fresh: Vec<Track> = scene
-                .lift(&new_pose, &corners, &gbuf, f)
-                .into_iter()
-                .filter(|t| scene.visible(&new_pose, t, &gbuf))
+        let reacquired = found.len();
+        if reacquired > 0 {
+            measured.extend(found.iter().copied());
+            if let Some((p2, inl2)) = fit(&measured, &landmarks, &new_pose, &mut rng) {
+                new_pose = p2;
+                inl = inl2;
+            }
+        }
+        // Every landmark found in this frame is an observation for the adjustments, the
+        // outliers of this pose too: at a loop closure they are the anchors that disagree
+        // with the drifted chain.
+        observations.extend(measured.iter().map(|(i, q)| Observation {
+            frame: f,
+            landmark: *i,
+            px: *q,
+        }));
+        // 3. Close the loop: anchors measured in this frame that agree on a pose among
+        //    themselves but not with the tracked pose.
+        let anchors: Vec<(DVec2, DVec3)> = measured
+            .iter()
+            .filter(|(i, _)| landmarks[*i].anchor)
+            .map(|(i, q)| (*q, landmarks[*i].object))
+            .collect();
+        let mut loop_closed = false;
+        if anchors.len() >= MIN_ANCHORS && f >= last_closure + opts.closure_interval {
+            let agree = robust_pose(&k, &new_pose, &anchors, opts, &mut rng)
+                .map_or(0, |(_, a)| a.iter().filter(|b| **b).count());
+            let mut r = vec![0.0; 2 * anchors.len()];
+            reprojection(&k, &new_pose, &anchors, &mut r);
+            let mut off: Vec<f64> = (0..anchors.len())
+                .map(|j| r[2 * j].hypot(r[2 * j + 1]))
                 .collect();
-            added = fresh.len();
-            tracks.extend(fresh);
-            refs.insert(f, next.levels[0].clone());
+            off.sort_by(f64::total_cmp);
+            if agree >= MIN_ANCHORS && off[off.len() / 2] > opts.closure_px {
+                cam_poses.push(new_pose);
+                let rays: Vec<LandmarkRay> = landmarks.iter().map(|l| l.ray(&k)).collect();
+                let rep = bundle_adjust(
+                    &k,
+                    &mut cam_poses,
+                    &rays,
+                    &observations,
+                    opts.bundle_iterations,
+                    opts.bundle_huber_px,
+                );
+                new_pose = cam_poses.pop().expect("pose of this frame");
+                // The previous frame's refined pose (the velocity comes from it at the end
+                // of this frame).
+                if let Some(p) = cam_poses.last() {
+                    pose = *p;
+                }
+                for (l, ray) in landmarks.iter_mut().zip(&rays) {
+                    if let Some(x) =
+                        ray.lift(&cam_poses.get(l.ref_frame).copied().unwrap_or(new_pose))
+                    {
+                        let shift = x - l.object;
+                        l.surface.iter_mut().for_each(|p| *p += shift);
+                        l.object = x;
+                    }
+                    l.anchor = false;
+                }
+                let corr: Vec<(DVec2, DVec3)> = measured
+                    .iter()
+                    .map(|(i, q)| (*q, landmarks[*i].object))
+                    .collect();
+                let mut r = vec![0.0; 2 * corr.len()];
+                reprojection(&k, &new_pose, &corr, &mut r);
+                inl = (0..corr.len())
+                    .map(|j| r[2 * j].hypot(r[2 * j + 1]) < opts.inlier_px)
+                    .collect();
+                gbuf = rasterize(mesh, scene.object_to_world(&new_pose), camera, 1);
+                mask = scene.object_mask(&gbuf, opts.erode_px);
+                closures.push(rep);
+                last_closure = f;
+                loop_closed = true;
+            }
         }
-        // Forget reference images no live point refers to.
-        refs.retain(|r, _| tracks.iter().any(|t| t.ref_frame == *r));
+        if reacquired > 0 && !loop_closed {
+            gbuf = rasterize(mesh, scene.object_to_world(&new_pose), camera, 1);
+            mask = scene.object_mask(&gbuf, opts.erode_px);
+        }
+        let corr: Vec<(DVec2, DVec3)> = measured
+            .iter()
+            .zip(&inl)
+            .filter(|(_, b)| **b)
+            .map(|((i, q), _)| (*q, landmarks[*i].object))
+            .collect();
+        let mut res = vec![0.0; 2 * corr.len()];
+        reprojection(&k, &new_pose, &corr, &mut res);
+        let rms = (res.iter().map(|e| e * e).sum::<f64>() / corr.len().max(1) as f64).sqrt();
+        // 4. Keep the landmarks that are inliers, face the camera and stay inside the object.
+        let mut live = 0;
+        for ((i, q), b) in measured.iter().zip(&inl) {
+            let l = &mut landmarks[*i];
+            l.last_seen = f;
+            if !*b {
+                l.strikes += 1;
+                continue;
+            }
+            if scene
+                .visible(&new_pose, l.object, l.normal, &gbuf)
+                .is_some()
+                && in_mask(&mask, *q)
+            {
+                l.live = Some(*q);
+                l.strikes = 0;
+                live += 1;
+            }
+        }
+        // 5. Lift new corners where too few points remain.
+        let mut added = 0;
+        if live < opts.min_points {
+            added = lift_corners(
+                &scene,
+                &new_pose,
+                f,
+                level0,
+                &img,
+                &gbuf,
+                &mask,
+                opts,
+                opts.max_points.saturating_sub(live),
+                &mut landmarks,
+            );
+        }
         reports.push(FrameReport {
             frame: f,
-            tracked: moved.len(),
-            inliers: inlier_corr.len(),
+            tracked,
+            inliers: corr.len(),
             rms_px: rms,
             added,
+            reacquired,
+            loop_closed,
             step_deg: rotation_angle_deg(pose.r, new_pose.r),
         });
         prev_pose = pose;
         pose = new_pose;
-        poses.push(scene.object_to_world(&pose));
+        cam_poses.push(pose);
         pyr = next;
-        progress(f, poses[f]);
+        progress(f, scene.object_to_world(&pose));
     }
-    Ok(Registration { poses, reports })
+    let bundle = (opts.bundle_iterations > 0).then(|| {
+        let rays: Vec<LandmarkRay> = landmarks.iter().map(|l| l.ray(&k)).collect();
+        bundle_adjust(
+            &k,
+            &mut cam_poses,
+            &rays,
+            &observations,
+            opts.bundle_iterations,
+            opts.bundle_huber_px,
+        )
+    });
+    Ok(Registration {
+        poses: cam_poses.iter().map(|p| scene.object_to_world(p)).collect(),
+        reports,
+        landmarks: landmarks.len(),
+        observations: observations.len(),
+        closures,
+        bundle,
+    })
+}
+
+/// One landmark seen in one frame, for [`bundle_adjust`].
+#[derive(Clone, Copy, Debug)]
+struct Observation {
+    frame: usize,
+    landmark: usize,
+    px: DVec2,
+}
+
+/// A landmark as the final adjustment sees it: the camera-space ray of its reference pixel
+/// in its reference frame, and the mesh facet (a plane in object space) that ray hit.
+#[derive(Clone, Copy, Debug)]
+struct LandmarkRay {
+    ref_frame: usize,
+    ray: DVec3,
+    facet_point: DVec3,
+    facet_normal: DVec3,
+}
+
+impl LandmarkRay {
+    /// The object point of the ray at the reference pose `pose`.
+    fn lift(&self, pose: &Pose) -> Option<DVec3> {
+        let inv = pose.inverse();
+        let d = inv.r * self.ray;
+        let den = self.facet_normal.dot(d);
+        if den.abs() < 1e-12 {
+            return None;
+        }
+        let s = self.facet_normal.dot(self.facet_point - inv.t) / den;
+        (s > 0.0).then(|| inv.t + d * s)
+    }
+}
+
+/// What [`bundle_adjust`] did.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BundleReport {
+    /// Observations used (those of a landmark outside its reference frame).
+    pub observations: usize,
+    /// RMS reprojection error before and after, pixels (observations within 4 Huber
+    /// scales of the final poses).
+    pub rms_before_px: f64,
+    pub rms_after_px: f64,
+    /// Share of the observations beyond 4 Huber scales after the adjustment (false matches,
+    /// slipped tracks).
+    pub outlier_share: f64,
+    /// Levenberg–Marquardt iterations accepted.
+    pub iterations: usize,
+}
+
+/// The final adjustment: every pose but the first (the given one, which fixes the gauge)
+/// refined jointly so that each landmark observation reprojects where it was measured, a
+/// landmark being its reference ray lifted onto its facet *at its reference frame's pose*.
+/// So a landmark found again 160 frames after it was lifted ties that frame to its reference
+/// frame directly, and the joint solve spreads the correction over the chain of frames in
+/// between, which a frame-by-frame tracker cannot do (it only ever pulls the current frame).
+/// There are no point unknowns: a point's position follows from its reference pose and the
+/// known mesh, which also keeps the scale and depth that points free in space would let
+/// drift. Levenberg–Marquardt on the dense normal equations (`6 (frames - 1)` unknowns;
+/// numerical 2x12 Jacobians per observation), Huber loss with scale `huber_px` (false matches
+/// on repetitive texture and slipped tracks are in the data).
+///
+/// The lift onto the facet plane rather than the mesh is exact while a correction keeps the
+/// reference ray on the same facet, and off by the facet's curvature sag beyond it.
+fn bundle_adjust(
+    k: &Pinhole,
+    poses: &mut [Pose],
+    rays: &[LandmarkRay],
+    obs: &[Observation],
+    iterations: usize,
+    huber_px: f64,
+) -> BundleReport {
+    let nf = poses.len();
+    let n = 6 * nf.saturating_sub(1);
+    let obs: Vec<Observation> = obs
+        .iter()
+        .filter(|o| rays[o.landmark].ref_frame != o.frame)
+        .copied()
+        .collect();
+    let residual = |poses: &[Pose], o: &Observation| -> Option<DVec2> {
+        let l = &rays[o.landmark];
+        let x = l.lift(&poses[l.ref_frame])?;
+        Some(k.project(poses[o.frame].apply(x))? - o.px)
+    };
+    let rho = |r: f64| {
+        if r <= huber_px {
+            r * r
+        } else {
+            2.0 * huber_px * r - huber_px * huber_px
+        }
+    };
+    // Observations further than this from where the tracker's poses put them are dropped.
+    let gross_px = 10.0;
+    let keep: Vec<Observation> = obs
+        .iter()
+        .filter(|o| residual(poses, o).is_some_and(|r| r.length() < gross_px))
+        .copied()
+        .collect();
+    let cost = |poses: &[Pose]| -> f64 {
+        keep.iter()
+            .map(|o| residual(poses, o).map_or(rho(gross_px), |r| rho(r.length())))
+            .sum()
+    };
+    let stats = |poses: &[Pose]| -> (f64, f64) {
+        let (mut s, mut m, mut out) = (0.0f64, 0.0f64, 0.0f64);
+        for o in &keep {
+            match residual(poses, o) {
+                Some(r) if r.length() < 4.0 * huber_px => {
+                    s += r.length_squared();
+                    m += 1.0;
+                }
+                _ => out += 1.0,
+            }
+        }
+        ((s / m.max(1.0)).sqrt(), out / (m + out).max(1.0))
+    };
+    let (rms_before, _) = stats(poses);
+    let mut current = cost(poses);
+    let mut lambda = 1e-4;
+    let mut accepted = 0;
+    let perturb = |poses: &[Pose], delta: &[f64]| -> Vec<Pose> {
+        poses
+            .iter()
+            .enumerate()
+            .map(|(f, p)| {
+                if f == 0 {
+                    *p
+                } else {
+                    p.perturbed(&delta[6 * (f - 1)..6 * f])
+                }
+            })
+            .collect()
+    };
+    for _ in 0..iterations {
+        if n == 0 {
+            break;
+        }
+        let mut hess = vec![0.0; n * n];
+        let mut grad = vec![0.0; n];
+        for o in &keep {
+            let Some(r) = residual(poses, o) else {
+                continue;
+            };
+            let rl = r.length();
+            let w = if rl <= huber_px { 1.0 } else { huber_px / rl };
+            let ref_f = rays[o.landmark].ref_frame;
+            let l = &rays[o.landmark];
+            // Residual with the observing and the reference pose given separately.
+            let res2 = |po: &Pose, pr: &Pose| -> Option<DVec2> {
+                Some(k.project(po.apply(l.lift(pr)?))? - o.px)
+            };
+            let mut cols: Vec<(usize, DVec2)> = Vec::with_capacity(12);
+            for (which, &f) in [o.frame, ref_f].iter().enumerate() {
+                if f == 0 {
+                    continue;
+                }
+                for c in 0..6 {
+                    let h = 1e-6;
+                    let mut d = [0.0; 6];
+                    d[c] = h;
+                    let pp = poses[f].perturbed(&d);
+                    d[c] = -h;
+                    let pm = poses[f].perturbed(&d);
+                    let (rp, rm) = if which == 0 {
+                        (res2(&pp, &poses[ref_f]), res2(&pm, &poses[ref_f]))
+                    } else {
+                        (res2(&poses[o.frame], &pp), res2(&poses[o.frame], &pm))
+                    };
+                    if let (Some(a), Some(b)) = (rp, rm) {
+                        cols.push((6 * (f - 1) + c, (a - b) / (2.0 * h)));
+                    }
+                }
+            }
+            for &(i, ji) in &cols {
+                grad[i] += w * ji.dot(r);
+                for &(j, jj) in &cols {
+                    hess[i * n + j] += w * ji.dot(jj);
+                }
+            }
+        }
+        let mut improved = false;
+        for _ in 0..8 {
+            let mut damped = hess.clone();
+            for i in 0..n {
+                damped[i * n + i] += lambda * hess[i * n + i].max(1e-9) + 1e-12;
+            }
+            let neg: Vec<f64> = grad.iter().map(|g| -g).collect();
+            let Some(delta) = crate::linalg::cholesky_solve(&damped, &neg, n) else {
+                lambda *= 10.0;
+                continue;
+            };
+            let trial = perturb(poses, &delta);
+            let c = cost(&trial);
+            if c < current {
+                poses.copy_from_slice(&trial);
+                let rel = (current - c) / current.max(1e-300);
+                current = c;
+                lambda = (lambda * 0.1).max(1e-9);
+                accepted += 1;
+                improved = rel > 1e-7;
+                break;
+            }
+            lambda *= 10.0;
+        }
+        if !improved {
+            break;
+        }
+    }
+    let (rms_after, outlier_share) = stats(poses);
+    BundleReport {
+        observations: keep.len(),
+        rms_before_px: rms_before,
+        rms_after_px: rms_after,
+        outlier_share,
+        iterations: accepted,
+    }
+}
+
+/// Detects up to `want` Shi-Tomasi corners of `img` inside `mask`, away from the live
+/// landmarks, lifts those facing the camera by at least `lift_min_cos` onto the mesh at
+/// `pose` and adds them as live landmarks of frame `frame_index` with their reference patch
+/// from `blurred` (level 0 of the frame's pyramid). Returns how many were added.
+#[allow(clippy::too_many_arguments)]
+fn lift_corners(
+    scene: &Scene,
+    pose: &Pose,
+    frame_index: usize,
+    blurred: &GrayImage,
+    img: &GrayImage,
+    gbuf: &afm_core::raster::GBuffer,
+    mask: &[bool],
+    opts: &RegisterOptions,
+    want: usize,
+    landmarks: &mut Vec<Landmark>,
+) -> usize {
+    let w = img.width;
+
+    let have: Vec<DVec2> = landmarks.iter().filter_map(|l| l.live).collect();
+    // More corners than wanted: some fail the facing test.
+    let corners = shi_tomasi(
+        img,
+        2 * want,
+        0.01,
+        opts.min_distance_px,
+        |x, y| mask[(y * w + x) as usize],
+        &have,
+    );
+    let mut added = 0;
+    for p in corners {
+        if added >= want {
+            break;
+        }
+        let Some((x, n, facet)) = scene.lift_facet(pose, p, gbuf) else {
+            continue;
+        };
+        if scene.facing(pose, x, n) < opts.lift_min_cos || scene.visible(pose, x, n, gbuf).is_none()
+        {
+            continue;
+        }
+        landmarks.push(Landmark {
+            object: x,
+            normal: n,
+            patch: Patch::new(blurred, p, opts.window_half),
+            surface: scene.surface_window(pose, p, x, n, opts.window_half, gbuf),
+            ref_px: p,
+            ref_frame: frame_index,
+            facet_point: x,
+            facet_normal: facet,
+            last_seen: frame_index,
+            anchor: false,
+            live: Some(p),
+            strikes: 0,
+        });
+        added += 1;
+    }
+    added
 }
 
 /// Gray values for tracking from linear radiance: luma, sRGB-encoded (so that dark texture
@@ -1472,10 +2260,9 @@ mod tests {
         assert!(reg.reports.iter().all(|r| r.inliers >= 20));
     }
 
-    /// The full measurement (a table on stdout): `cargo test -p afm-capture --lib --
-    /// --ignored --nocapture registration_360`. It reports how far tracking got when it is
-    /// lost instead of failing, and asserts only the part measured to work (see the report
-    /// in ARCHITECTURE.md).
+    /// The full measurement (a table on stdout): `cargo test -p afm-capture --release --lib
+    /// -- --ignored --nocapture registration_360`. Prints the error of the tracker's pose
+    /// (online, before any adjustment reached that frame) and of the returned pose per frame.
     #[test]
     #[ignore]
     fn registration_360_frames_two_axes_table() {
@@ -1484,7 +2271,7 @@ mod tests {
             synthetic_textured_sequence(256, 360, 360, 0.01, 11).unwrap();
         let t_render = t0.elapsed().as_secs_f64();
         let t1 = std::time::Instant::now();
-        let errs = std::cell::RefCell::new(Vec::new());
+        let online = std::cell::RefCell::new(Vec::new());
         let outcome = register_sequence(
             &cam,
             &mesh,
@@ -1493,35 +2280,106 @@ mod tests {
             &RegisterOptions::default(),
             |i| Ok(imgs[i].clone()),
             |f, pose| {
-                errs.borrow_mut()
+                online
+                    .borrow_mut()
                     .push(rotation_errors(&[pose], &truth[f..=f])[0])
             },
         );
         let t_track = t1.elapsed().as_secs_f64();
-        let errs = errs.into_inner();
-        println!("frame  rot_err_deg");
+        let online = online.into_inner();
+        let reg = match outcome {
+            Ok(reg) => reg,
+            Err(e) => {
+                let n = online.len();
+                println!(
+                    "tracking lost after {n} of 360 frames ({e}); online mean {:.3} deg",
+                    online.iter().sum::<f64>() / n as f64
+                );
+                panic!("{e}");
+            }
+        };
+        let errs = rotation_errors(&reg.poses, &truth);
+        println!("frame  rot_err_deg  online_deg  tracked inliers reacquired added loop");
         for (f, e) in errs.iter().enumerate() {
-            if f % 20 == 0 || f + 1 == errs.len() {
-                println!("{f:5}  {e:11.3}");
+            if f % 20 == 0 || f + 1 == errs.len() || reg.reports[f].loop_closed {
+                let r = &reg.reports[f];
+                println!(
+                    "{f:5}  {e:11.3}  {:10.3}  {:7} {:7} {:10} {:5} {:4}",
+                    online[f],
+                    r.tracked,
+                    r.inliers,
+                    r.reacquired,
+                    r.added,
+                    if r.loop_closed { "yes" } else { "" }
+                );
             }
         }
-        let n = errs.len();
-        let mean = errs.iter().sum::<f64>() / n as f64;
-        match &outcome {
-            Ok(_) => println!(
-                "360 frames, 2 axes, 256x256 pinhole, 1% noise: mean rotation error {mean:.3} deg, drift at last frame {:.3} deg; render {t_render:.1} s, track {t_track:.1} s ({:.1} ms/frame)",
-                errs[n - 1],
-                1000.0 * t_track / n as f64
-            ),
-            Err(e) => println!(
-                "tracking lost after {n} of 360 frames ({e}); mean rotation error over them {mean:.3} deg, at the last {:.3} deg; track {t_track:.1} s",
-                errs[n - 1]
-            ),
-        }
-        let first_half: f64 = errs.iter().take(90).sum::<f64>() / 90.0;
+        let n = errs.len() as f64;
+        let mean = errs.iter().sum::<f64>() / n;
+        let max = errs.iter().copied().fold(0.0, f64::max);
+        let online_mean = online.iter().sum::<f64>() / n;
+        println!(
+            "360 frames, 2 axes, 256x256 pinhole, 1% noise: mean rotation error {mean:.3} deg (max {max:.3}), drift at last frame {:.3} deg; online (tracker only): mean {online_mean:.3}, last {:.3} deg; {} loop closures, final adjustment {:?}; render {t_render:.1} s, track {t_track:.1} s ({:.1} ms/frame)",
+            errs[errs.len() - 1],
+            online[online.len() - 1],
+            reg.closures.len(),
+            reg.bundle,
+            1000.0 * t_track / n
+        );
+        assert!(mean < 0.5, "mean rotation error {mean} deg");
         assert!(
-            first_half < 0.5,
-            "mean error over frames 0..90: {first_half}"
+            errs[errs.len() - 1] < 2.0,
+            "drift {} deg",
+            errs[errs.len() - 1]
+        );
+    }
+
+    /// Drift needs a long sequence; a full turn about one axis at 6 degrees per frame is
+    /// short but brings the first frame's surface back, so it checks both the tracker (the
+    /// error before the turn closes) and the loop closure with the final adjustment.
+    #[test]
+    fn one_turn_closes_the_loop_and_keeps_the_drift_small() {
+        let (cam, mesh, imgs, truth) = synthetic_textured_sequence(160, 120, 60, 0.01, 3).unwrap();
+        let run = |opts: &RegisterOptions| {
+            register_sequence(
+                &cam,
+                &mesh,
+                imgs.len(),
+                truth[0],
+                opts,
+                |i| Ok(imgs[i].clone()),
+                |_, _| {},
+            )
+            .unwrap()
+        };
+        let reg = run(&RegisterOptions::default());
+        let errs = rotation_errors(&reg.poses, &truth);
+        let mean = errs.iter().sum::<f64>() / errs.len() as f64;
+        let last = errs[errs.len() - 1];
+        let found: usize = reg.reports[40..].iter().map(|r| r.reacquired).sum();
+        eprintln!(
+            "one turn, 60 frames: mean {mean:.3} deg, last {last:.3} deg, {found} found again after frame 40, {} closures, adjustment {:?}",
+            reg.closures.len(),
+            reg.bundle
+        );
+        // The frame-0 surface comes back in the last ~15 frames; its landmarks are found again.
+        assert!(found >= 10, "{found} landmarks found again");
+        assert!(mean < 0.5 && last < 1.0, "mean {mean} last {last}");
+        let b = reg.bundle.expect("final adjustment");
+        assert!(
+            b.rms_after_px <= b.rms_before_px && b.rms_after_px < 0.5,
+            "{b:?}"
+        );
+        // The tracker alone (no loop closure, no final adjustment) ends further off: measured
+        // 3.0 deg at the last frame, against 0.3 with them.
+        let alone = run(&RegisterOptions {
+            bundle_iterations: 0,
+            ..Default::default()
+        });
+        let last_alone = *rotation_errors(&alone.poses, &truth).last().unwrap();
+        assert!(
+            last_alone > last,
+            "tracker alone {last_alone} deg, adjusted {last} deg"
         );
     }
 
