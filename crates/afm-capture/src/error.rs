@@ -80,6 +80,15 @@ pub enum Error {
         reported: String,
         tolerance_deg: f64,
     },
+    /// The stage stopped making progress before reaching where it was sent (continuous
+    /// capture: a stall, an obstacle, a motor fault).
+    #[error("{port}: stalled at {reported} on the way to {target} (no progress for {seconds} s)")]
+    Stalled {
+        port: String,
+        target: String,
+        reported: String,
+        seconds: f64,
+    },
     /// A port spec such as `ptu-d46:/dev/ttyUSB0@9600` that cannot be parsed.
     #[error("port spec {spec:?}: {what}")]
     Spec { spec: String, what: String },

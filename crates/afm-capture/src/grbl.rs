@@ -417,6 +417,18 @@ impl RotationStage for Grbl {
         self.known
     }
 
+    /// Later moves use `G1` with this feed (GRBL caps it at the `$110` rate).
+    fn set_speed(&mut self, deg_per_s: f64) -> Result<()> {
+        if !(deg_per_s.is_finite() && deg_per_s > 0.0) {
+            return Err(Error::Invalid(format!(
+                "{}: speed must be positive, got {deg_per_s} deg/s",
+                self.link.name()
+            )));
+        }
+        self.opts.feed_deg_per_s = Some(deg_per_s);
+        Ok(())
+    }
+
     fn home(&mut self, timeout: Duration) -> Result<Angles> {
         self.reset()?;
         self.command("$H", timeout)?;

@@ -18,12 +18,15 @@
 
 pub mod acquire;
 pub mod calibrate;
+pub mod clock;
+pub mod continuous;
 #[cfg(any(test, feature = "emulators"))]
 pub mod emulator;
 pub mod error;
 pub mod grbl;
 pub mod linalg;
 mod link;
+pub mod mount;
 pub mod plan;
 pub mod ptu;
 pub mod register;

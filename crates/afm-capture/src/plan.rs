@@ -106,6 +106,34 @@ impl Plan {
         Ok(())
     }
 
+    /// The plan's turning points, for a continuous capture: the first frame, every frame
+    /// after which the motion changes direction or axis (a sweep's end, a tilt step), and
+    /// the last frame. Visiting them in order at a constant speed passes through every frame
+    /// of the plan.
+    pub fn waypoints(&self) -> Vec<Angles> {
+        let a = &self.angles;
+        let mut out: Vec<Angles> = Vec::new();
+        let dir = |p: &Angles, q: &Angles| {
+            let d = (q.pan_deg - p.pan_deg, q.tilt_deg - p.tilt_deg);
+            let n = d.0.hypot(d.1);
+            if n == 0.0 {
+                (0.0, 0.0)
+            } else {
+                (d.0 / n, d.1 / n)
+            }
+        };
+        for i in 0..a.len() {
+            let turning = i == 0 || i + 1 == a.len() || {
+                let (u, v) = (dir(&a[i - 1], &a[i]), dir(&a[i], &a[i + 1]));
+                (u.0 - v.0).abs() + (u.1 - v.1).abs() > 1e-9
+            };
+            if turning && out.last() != Some(&a[i]) {
+                out.push(a[i]);
+            }
+        }
+        out
+    }
+
     /// The distinct rotation axes (in the object frame) the plan's pan sweeps turn about.
     pub fn object_axes(&self) -> Vec<DVec3> {
         let mut tilts: Vec<f64> = self.angles.iter().map(|a| a.tilt_deg).collect();
@@ -145,6 +173,22 @@ mod tests {
         };
         let e = p.check("x", &limits).unwrap_err().to_string();
         assert!(e.contains("plan frame 0"), "{e}");
+        // A continuous capture visits the sweeps' ends: there, the tilt step, and back.
+        assert_eq!(
+            p.waypoints(),
+            vec![
+                Angles::new(-90.0, -30.0),
+                Angles::new(90.0, -30.0),
+                Angles::new(90.0, 0.0),
+                Angles::new(-90.0, 0.0),
+                Angles::new(-90.0, 30.0),
+                Angles::new(90.0, 30.0),
+            ]
+        );
+        assert_eq!(
+            turntable(0.0, 350.0, 36).unwrap().waypoints(),
+            vec![Angles::pan(0.0), Angles::pan(350.0)]
+        );
     }
 
     #[test]

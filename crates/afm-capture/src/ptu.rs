@@ -17,6 +17,7 @@
 //! | move | `PP<n> `, `TP<n> ` | `*`                    | absolute move, immediate mode |
 //! | wait | `A `       | `*` once both axes stopped     | await completion |
 //! | home | `R `       | `*` after recalibration        | reset; followed by `A `, `PP `, `TP ` |
+//! | speed | `PS<n> `, `TS<n> ` | `*`                   | target speed, positions per second (continuous capture) |
 //!
 //! Failure replies are `! <message>` (e.g. `! Maximum allowable Pan position is 3090`) and
 //! become [`Error::Refused`] with the message. The unit starts in verbose mode with echo on,
@@ -286,6 +287,24 @@ impl RotationStage for PtuD46 {
 
     fn last_angles(&self) -> Option<Angles> {
         self.known
+    }
+
+    /// `PS<n>` and `TS<n>` with `n` the speed in positions (steps) per second, at least 1;
+    /// the unit refuses speeds above its upper limit (`PU`) with `! Maximum allowable ...`.
+    fn set_speed(&mut self, deg_per_s: f64) -> Result<()> {
+        if !(deg_per_s.is_finite() && deg_per_s > 0.0) {
+            return Err(Error::Invalid(format!(
+                "{}: speed must be positive, got {deg_per_s} deg/s",
+                self.link.name()
+            )));
+        }
+        for (axis, cmd) in ["PS", "TS"].into_iter().enumerate() {
+            let steps = (deg_per_s * 3600.0 / self.res_arcsec[axis])
+                .round()
+                .max(1.0) as i64;
+            self.command(&format!("{cmd}{steps}"))?;
+        }
+        Ok(())
     }
 
     fn home(&mut self, timeout: Duration) -> Result<Angles> {

@@ -3,9 +3,17 @@
 //! Deterministic: targets are rounded to whole steps, and a move takes
 //! `max axis travel / speed` on a virtual clock, so the same commands always give the same
 //! angles and timings. With `realtime` it also sleeps for that long, for demos.
+//!
+//! With a [`Clock`] attached ([`SimStage::with_clock`]) the motion is timed: each axis moves
+//! at the set speed from where it was when the move was sent, `angles()` while moving
+//! reports where the axes are at that instant (as a controller's position query does), and
+//! `wait_idle` waits on the clock. Continuous capture needs that; with a
+//! [`VirtualClock`](crate::clock::VirtualClock) shared with the acquisition loop it runs
+//! instantly and reproducibly.
 
 use std::time::Duration;
 
+use crate::clock::SharedClock;
 use crate::stage::{Angles, Axes, Limits, Resolution, RotationStage};
 use crate::{Error, Result};
 
@@ -65,10 +73,13 @@ impl SimConfig {
 /// A simulated stage.
 pub struct SimStage {
     cfg: SimConfig,
+    /// Where the axes were when the current move started (or are, at rest).
     pos: Angles,
     target: Option<Angles>,
     known: Option<Angles>,
     clock: Duration,
+    /// Timed motion: the clock and the time the current move started on it.
+    timed: Option<(SharedClock, f64)>,
 }
 
 impl SimStage {
@@ -86,6 +97,42 @@ impl SimStage {
             target: None,
             known: None,
             clock: Duration::ZERO,
+            timed: None,
+        })
+    }
+
+    /// A stage whose motion is timed on `clock` (see the module docs).
+    pub fn with_clock(cfg: SimConfig, clock: SharedClock) -> Result<Self> {
+        let mut s = Self::new(cfg)?;
+        s.timed = Some((clock, 0.0));
+        Ok(s)
+    }
+
+    /// Where the axes are `elapsed_s` after the current move started: each axis at the
+    /// configured speed towards its target.
+    fn position_after(&self, elapsed_s: f64) -> Angles {
+        let Some(t) = self.target else {
+            return self.pos;
+        };
+        let travel = self.cfg.speed_deg_per_s * elapsed_s.max(0.0);
+        let axis = |from: f64, to: f64| {
+            let d = to - from;
+            if travel >= d.abs() {
+                to
+            } else {
+                from + d.signum() * travel
+            }
+        };
+        Angles::new(
+            axis(self.pos.pan_deg, t.pan_deg),
+            axis(self.pos.tilt_deg, t.tilt_deg),
+        )
+    }
+
+    /// Seconds the current move takes in all.
+    fn move_duration_s(&self) -> f64 {
+        self.target.map_or(0.0, |t| {
+            self.pos.max_abs_diff(&t) / self.cfg.speed_deg_per_s
         })
     }
 
@@ -118,6 +165,11 @@ impl RotationStage for SimStage {
 
     fn move_to(&mut self, target: Angles) -> Result<()> {
         self.cfg.limits.check("sim", &target)?;
+        if let Some((clock, start)) = &self.timed {
+            let now = clock.now_s();
+            self.pos = self.position_after(now - start);
+            self.timed = Some((clock.clone(), now));
+        }
         let r = self.cfg.resolution;
         self.target = Some(Angles::new(
             Self::quantise(target.pan_deg, Some(r.pan_deg)),
@@ -131,6 +183,25 @@ impl RotationStage for SimStage {
         let Some(target) = self.target else {
             return Ok(());
         };
+        if let Some((clock, start)) = self.timed.clone() {
+            let left = self.move_duration_s() - (clock.now_s() - start);
+            if left > timeout.as_secs_f64() {
+                clock.sleep(timeout);
+                self.known = None;
+                self.clock += timeout;
+                return Err(Error::Timeout {
+                    port: "sim".into(),
+                    command: "wait_idle".into(),
+                    timeout,
+                });
+            }
+            let left = Duration::from_secs_f64(left.max(0.0));
+            clock.sleep(left);
+            self.clock += left;
+            self.pos = target;
+            self.target = None;
+            return Ok(());
+        }
         let secs = self.pos.max_abs_diff(&target) / self.cfg.speed_deg_per_s;
         let d = Duration::from_secs_f64(secs);
         if d > timeout {
@@ -155,6 +226,19 @@ impl RotationStage for SimStage {
     }
 
     fn angles(&mut self) -> Result<Angles> {
+        if let Some((clock, start)) = &self.timed {
+            let elapsed = clock.now_s() - start;
+            if self.target.is_some() && elapsed < self.move_duration_s() {
+                // Moving: where the axes are now; a snapshot, not a pose at rest.
+                self.known = None;
+                return Ok(self.position_after(elapsed));
+            }
+            if let Some(t) = self.target.take() {
+                self.pos = t;
+            }
+            self.known = Some(self.pos);
+            return Ok(self.pos);
+        }
         if self.target.is_some() {
             // Moving: a snapshot is not a pose.
             self.known = None;
@@ -169,10 +253,25 @@ impl RotationStage for SimStage {
     }
 
     fn home(&mut self, timeout: Duration) -> Result<Angles> {
-        self.target = Some(Angles::default());
-        self.known = None;
+        self.move_to(Angles::default())?;
         self.wait_idle(timeout)?;
         self.angles()
+    }
+
+    fn set_speed(&mut self, deg_per_s: f64) -> Result<()> {
+        if !(deg_per_s.is_finite() && deg_per_s > 0.0) {
+            return Err(Error::Invalid(format!(
+                "sim: speed must be positive, got {deg_per_s} deg/s"
+            )));
+        }
+        // A move under way keeps going from where it is, at the new speed.
+        if let Some((clock, start)) = &self.timed {
+            let now = clock.now_s();
+            self.pos = self.position_after(now - start);
+            self.timed = Some((clock.clone(), now));
+        }
+        self.cfg.speed_deg_per_s = deg_per_s;
+        Ok(())
     }
 }
 
@@ -198,5 +297,30 @@ mod tests {
         assert!(matches!(e, Error::Timeout { .. }), "{e}");
         assert_eq!(p.last_angles(), None);
         assert_eq!(p.home(Duration::from_secs(4)).unwrap(), Angles::default());
+    }
+
+    #[test]
+    fn timed_sim_reports_positions_along_the_move() {
+        use crate::clock::{Clock, VirtualClock};
+        let clock = VirtualClock::new();
+        let mut s =
+            SimStage::with_clock(SimConfig::turntable(), std::sync::Arc::new(clock.clone()))
+                .unwrap();
+        s.set_speed(10.0).unwrap();
+        s.move_to(Angles::pan(30.0)).unwrap();
+        clock.sleep(Duration::from_secs(1));
+        let a = s.angles().unwrap();
+        assert!((a.pan_deg - 10.0).abs() < 1e-9, "{a}");
+        assert_eq!(s.last_angles(), None, "moving: a snapshot is not a pose");
+        // Redirected mid-move: it turns back from where it is.
+        s.move_to(Angles::pan(0.0)).unwrap();
+        clock.sleep(Duration::from_millis(500));
+        assert!((s.angles().unwrap().pan_deg - 5.0).abs() < 1e-9);
+        assert!(s.wait_idle(Duration::from_millis(100)).is_err());
+        s.wait_idle(Duration::from_secs(5)).unwrap();
+        assert_eq!(s.angles().unwrap(), Angles::pan(0.0));
+        assert_eq!(s.last_angles(), Some(Angles::pan(0.0)));
+        assert!((clock.now_s() - 2.0).abs() < 1e-9, "{}", clock.now_s());
+        assert!(s.set_speed(0.0).is_err());
     }
 }

@@ -8,6 +8,7 @@
 //! Baud rates default to the firmware's (9600 for the PTU, 115200 for GRBL). Unknown
 //! options are errors, so a typo cannot silently select a default.
 
+use crate::clock::{MonotonicClock, SharedClock};
 use crate::grbl::{Grbl, GrblOptions};
 use crate::ptu::{PtuD46, PtuOptions};
 use crate::sim::{SimConfig, SimStage};
@@ -132,6 +133,14 @@ impl StageSpec {
 
     /// Connects to the stage.
     pub fn open(&self) -> Result<Box<dyn RotationStage>> {
+        self.open_with_clock(None)
+    }
+
+    /// Connects to the stage; a simulated stage times its motion on `clock` when given (a
+    /// [`VirtualClock`](crate::clock::VirtualClock) shared with the acquisition loop), on the
+    /// monotonic clock with `realtime=1`, and not at all otherwise. Serial stages move in
+    /// real time whatever the clock.
+    pub fn open_with_clock(&self, clock: Option<SharedClock>) -> Result<Box<dyn RotationStage>> {
         Ok(match self {
             StageSpec::PtuD46 { path, baud } => {
                 Box::new(PtuD46::open(path, *baud, PtuOptions::default())?)
@@ -164,7 +173,14 @@ impl StageSpec {
                     cfg.speed_deg_per_s = *s;
                 }
                 cfg.realtime = *realtime;
-                Box::new(SimStage::new(cfg)?)
+                match clock {
+                    Some(c) => Box::new(SimStage::with_clock(cfg, c)?),
+                    None if *realtime => Box::new(SimStage::with_clock(
+                        cfg,
+                        std::sync::Arc::new(MonotonicClock::new()),
+                    )?),
+                    None => Box::new(SimStage::new(cfg)?),
+                }
             }
         })
     }

@@ -145,6 +145,14 @@ pub trait RotationStage: Send {
     /// Homes (recalibrates) the stage, waiting at most `timeout`, and returns the angles
     /// queried afterwards.
     fn home(&mut self, timeout: Duration) -> Result<Angles>;
+    /// Sets the speed of later moves on every axis, degrees per second (continuous capture
+    /// sweeps slowly while a video is filmed). A stage that cannot set its speed refuses.
+    fn set_speed(&mut self, deg_per_s: f64) -> Result<()> {
+        Err(crate::Error::Invalid(format!(
+            "{}: this stage cannot set its speed (asked for {deg_per_s} deg/s)",
+            self.port()
+        )))
+    }
 }
 
 impl<S: RotationStage + ?Sized> RotationStage for Box<S> {
@@ -174,6 +182,9 @@ impl<S: RotationStage + ?Sized> RotationStage for Box<S> {
     }
     fn home(&mut self, timeout: Duration) -> Result<Angles> {
         (**self).home(timeout)
+    }
+    fn set_speed(&mut self, deg_per_s: f64) -> Result<()> {
+        (**self).set_speed(deg_per_s)
     }
 }
 

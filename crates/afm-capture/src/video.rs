@@ -23,10 +23,11 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
-use glam::{DMat4, DQuat, Mat4};
+use glam::Mat4;
 use serde_json::{json, Value};
 
 use crate::calibrate::{Intrinsics, UndistortMap};
+use crate::mount::Mount;
 use crate::stage::Angles;
 use crate::{Error, Result};
 use afm_core::camera::{Camera, Projection};
@@ -310,14 +311,20 @@ pub struct StageLog {
 }
 
 impl StageLog {
-    /// Reads a log; errors name the file and line.
+    /// Reads a log; errors name the file and line. A last line without its line end is
+    /// ignored: a run interrupted while writing it leaves a torn line whose numbers may be
+    /// cut short (`12.5,3` of `12.5,31.0`), which would pass for a sample.
     pub fn load(path: &Path, offset_s: f64) -> Result<StageLog> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::File {
             path: path.to_path_buf(),
             source: e,
         })?;
+        let complete = match text.rfind('\n') {
+            Some(i) => &text[..=i],
+            None => "",
+        };
         let mut samples: Vec<(f64, Angles)> = Vec::new();
-        for (n, line) in text.lines().enumerate() {
+        for (n, line) in complete.lines().enumerate() {
             let l = line.trim();
             if l.is_empty() || l.starts_with('#') || l.starts_with(|c: char| c.is_alphabetic()) {
                 continue;
@@ -374,6 +381,32 @@ impl StageLog {
     }
 }
 
+/// Each frame's stage angles and pose from a stage log: `times` are `(frame index, time on
+/// the video's clock)`, the angles are interpolated in `log` (whose times were shifted onto
+/// the video's clock when it was loaded) and placed by `mount`. A frame more than `slack_s`
+/// outside the log is an error naming it: its pose would be a guess.
+pub fn poses_from_log(
+    times: &[(usize, f64)],
+    log: &StageLog,
+    slack_s: f64,
+    mount: &Mount,
+) -> Result<Vec<(Angles, Mat4)>> {
+    times
+        .iter()
+        .map(|&(i, t)| {
+            let a = log.at(t, slack_s).ok_or_else(|| {
+                Error::Invalid(format!(
+                    "frame {i} at {t:.3} s is outside the stage log ({:.3} to {:.3} s); \
+                     its pose would be unknown",
+                    log.samples[0].0,
+                    log.samples[log.samples.len() - 1].0
+                ))
+            })?;
+            Ok((a, mount.pose(&a).as_mat4()))
+        })
+        .collect()
+}
+
 /// Options of [`import_video`].
 #[derive(Clone, Debug)]
 pub struct ImportOptions {
@@ -389,10 +422,11 @@ pub struct ImportOptions {
     pub transfer: Transfer,
     /// Stage-angle log giving the poses.
     pub stage_log: Option<StageLog>,
-    /// The stage frame in the world (camera at the world origin looking down +Z): object
-    /// pose = `stage_to_world * R_stage(angles)`. Identity when not calibrated.
-    pub stage_to_world: DMat4,
-    /// Whether `stage_to_world` is a calibration (recorded in `capture.json`).
+    /// The mount (camera at the world origin looking down +Z): object pose =
+    /// `stage_to_world * R_stage(angles) * object_to_platform` ([`Mount`]). Identity when
+    /// not calibrated.
+    pub mount: Mount,
+    /// Whether `mount` is a calibration (recorded in `capture.json`).
     pub mount_calibrated: bool,
     /// Largest allowed distance in time from a frame to the stage log's range, seconds.
     pub log_slack_s: f64,
@@ -410,7 +444,7 @@ impl ImportOptions {
             crop: None,
             transfer: Transfer::Srgb,
             stage_log: None,
-            stage_to_world: DMat4::IDENTITY,
+            mount: Mount::IDENTITY,
             mount_calibrated: false,
             log_slack_s: 0.1,
             programs: Programs::default(),
@@ -470,29 +504,16 @@ pub fn import_video(
     let map = distorted.then(|| UndistortMap::new(&cropped));
     // Poses up front, so a frame without a known pose stops the import before any writing.
     let kept: Vec<usize> = (0..info.times_s.len()).step_by(opts.every).collect();
-    let mut poses = Vec::with_capacity(kept.len());
-    let mut angles = Vec::new();
-    for &i in &kept {
-        let t = info.times_s[i];
-        let pose = match &opts.stage_log {
-            Some(log) => {
-                let a = log.at(t, opts.log_slack_s).ok_or_else(|| {
-                    Error::Invalid(format!(
-                        "frame {i} at {t:.3} s is outside the stage log ({:.3} to {:.3} s); \
-                         its pose would be unknown",
-                        log.samples[0].0,
-                        log.samples[log.samples.len() - 1].0
-                    ))
-                })?;
-                angles.push(json!([a.pan_deg, a.tilt_deg]));
-                let q = DQuat::from_rotation_y(a.pan_deg.to_radians())
-                    * DQuat::from_rotation_x(a.tilt_deg.to_radians());
-                (opts.stage_to_world * DMat4::from_quat(q)).as_mat4()
-            }
-            None => Mat4::IDENTITY,
-        };
-        poses.push(pose);
-    }
+    let (angles, poses): (Vec<Value>, Vec<Mat4>) = match &opts.stage_log {
+        Some(log) => {
+            let times: Vec<(usize, f64)> = kept.iter().map(|&i| (i, info.times_s[i])).collect();
+            poses_from_log(&times, log, opts.log_slack_s, &opts.mount)?
+                .into_iter()
+                .map(|(a, m)| (json!([a.pan_deg, a.tilt_deg]), m))
+                .unzip()
+        }
+        None => (Vec::new(), vec![Mat4::IDENTITY; kept.len()]),
+    };
     let mesh = afm_core::mesh::Mesh::load(&opts.mesh)?;
     std::fs::create_dir_all(out.join("frames")).map_err(|e| Error::File {
         path: out.join("frames"),
@@ -573,8 +594,9 @@ pub fn import_video(
             "poses": "stage-log",
             "mount_calibrated": opts.mount_calibrated,
             "angles_deg": angles,
-            "note": if opts.mount_calibrated { "poses = stage_to_world * R_y(pan) R_x(tilt)" }
-                    else { "poses = R_y(pan) R_x(tilt) with an uncalibrated (identity) mount; afm register can place them" },
+            "mount": opts.mount.to_json(),
+            "note": if opts.mount_calibrated { "poses = stage_to_world * R_y(pan) R_x(tilt) * object_to_platform" }
+                    else { "poses = R_y(pan) R_x(tilt) with an uncalibrated (identity) mount; afm register --refine-mount calibrates it" },
         }),
         None => json!({
             "poses": "placeholder",
@@ -633,7 +655,7 @@ pub fn has_placeholder_poses(capture: &Capture) -> bool {
 mod tests {
     use super::*;
     use afm_core::synth::{MaterialLayout, MaterialParams, NdfFamily, RotationPlan, SynthScene};
-    use glam::Vec3;
+    use glam::{DMat4, DQuat, Vec3};
 
     /// A small synthetic sequence: a patchwork sphere, 32x32, 24 frames.
     fn synth_frames() -> (Camera, Vec<Vec<[f32; 3]>>) {

@@ -3,7 +3,10 @@
 //! It starts as the unit does after power-up: verbose feedback and echo on. Commands end with
 //! a space, CR or LF; replies are `*` (success, optionally followed by a value) or `! message`
 //! (failure), each ended by CR LF. `A` replies only once both axes have stopped; `R` moves both
-//! axes home and replies when they are there. A limit hit writes the asynchronous `!P`/`!T`
+//! axes home and replies when they are there. `PS`/`TS` query or set an axis's speed in
+//! positions per second (`! Maximum allowable Pan speed is N` above the limit); a move
+//! already under way continues at the speed it started with. A limit hit writes the
+//! asynchronous `!P`/`!T`
 //! with no line end, as the unit does, so it prefixes whatever line comes next.
 
 use std::time::Instant;
@@ -21,8 +24,10 @@ pub struct PtuConfig {
     pub pan_limits: (i64, i64),
     /// Tilt `(TN, TX)` in steps.
     pub tilt_limits: (i64, i64),
-    /// Steps per second on both axes.
+    /// Steps per second on both axes at power-up.
     pub speed_steps_per_s: f64,
+    /// Largest speed `PS`/`TS` accept, steps per second.
+    pub max_speed_steps_per_s: f64,
     /// Steps at power-up.
     pub start: (i64, i64),
 }
@@ -35,6 +40,7 @@ impl Default for PtuConfig {
             tilt_limits: (-907, 604),
             // Fast enough for tests: 10 deg (about 195 steps) in about 50 ms.
             speed_steps_per_s: 4000.0,
+            max_speed_steps_per_s: 8000.0,
             start: (0, 0),
         }
     }
@@ -47,6 +53,8 @@ struct Axis {
     motion: Motion,
     /// Set when an injected limit hit stops this axis short; cleared once reported.
     limit_pending: bool,
+    /// Speed of the next move, steps per second.
+    speed: f64,
 }
 
 impl Axis {
@@ -68,12 +76,14 @@ struct Ptu {
 /// Starts an emulated PTU-D46; returns its handle and the port the backend should use.
 pub fn start(cfg: PtuConfig) -> std::io::Result<(Emulator, TTYPort)> {
     let now = Instant::now();
+    let speed = cfg.speed_steps_per_s;
     let axis = |name, letter, limits, pos: i64| Axis {
         name,
         letter,
         limits,
         motion: Motion::at_rest(pos as f64, now),
         limit_pending: false,
+        speed,
     };
     let ptu = Ptu {
         axes: [
@@ -158,8 +168,8 @@ impl Ptu {
                 let Ok(target) = arg.parse::<i64>() else {
                     return reply(out, "! Illegal position argument");
                 };
-                let speed = self.cfg.speed_steps_per_s;
                 let axis = &mut self.axes[usize::from(head == "TP")];
+                let speed = axis.speed;
                 if target > axis.limits.1 {
                     let msg = format!(
                         "! Maximum allowable {} position is {}",
@@ -188,6 +198,36 @@ impl Ptu {
                     start: now,
                     speed,
                 };
+                reply(out, "*");
+            }
+            ("PS" | "TS", "") => {
+                let axis = &self.axes[usize::from(head == "TS")];
+                let v = axis.speed.round() as i64;
+                if terse {
+                    reply(out, &format!("* {v}"));
+                } else {
+                    reply(
+                        out,
+                        &format!("* Target {} speed is {v} positions/sec", axis.name),
+                    );
+                }
+            }
+            ("PS" | "TS", _) => {
+                let Ok(v) = arg.parse::<i64>() else {
+                    return reply(out, "! Illegal speed argument");
+                };
+                let max = self.cfg.max_speed_steps_per_s;
+                let axis = &mut self.axes[usize::from(head == "TS")];
+                if v as f64 > max {
+                    return reply(
+                        out,
+                        &format!("! Maximum allowable {} speed is {}", axis.name, max as i64),
+                    );
+                }
+                if v <= 0 {
+                    return reply(out, "! Illegal speed argument");
+                }
+                axis.speed = v as f64;
                 reply(out, "*");
             }
             ("A", "") => self.await_pending = true,
