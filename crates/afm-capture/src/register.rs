@@ -50,6 +50,8 @@ use crate::linalg::{
     levenberg_marquardt, nearest_rotation, null_vector, rotation_angle_deg, rotation_from_vector,
     LmOptions,
 };
+use crate::mount::{fit_mount, Mount, MountFit};
+use crate::stage::Angles;
 use crate::{Error, Result};
 use afm_core::camera::{Camera, Projection};
 use afm_core::capture::Capture;
@@ -968,6 +970,9 @@ pub struct Registration {
     pub closures: Vec<BundleReport>,
     /// The final adjustment, when run.
     pub bundle: Option<BundleReport>,
+    /// The mount fitted to these poses and the capture's stage angles
+    /// ([`register_capture`] with [`MountRefinement::Refine`]).
+    pub mount: Option<MountFit>,
 }
 
 impl Registration {
@@ -1673,6 +1678,7 @@ pub fn register_sequence(
         observations: observations.len(),
         closures,
         bundle,
+        mount: None,
     })
 }
 
@@ -1971,16 +1977,81 @@ pub enum FirstPose {
     Correspondences(Correspondences),
 }
 
+/// What [`register_capture`] does with stage angles recorded in the capture.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub enum MountRefinement {
+    /// Write the registered poses.
+    #[default]
+    Off,
+    /// Fit the mount calibration ([`crate::mount`]) to the registered poses and the stage
+    /// angles in `stage.angles_deg`, from `start` (or a closed-form estimate), and write the
+    /// poses of the reported angles placed by it.
+    Refine { start: Option<Box<Mount>> },
+}
+
+/// The stage angles recorded in a capture's `stage.angles_deg` (`[[pan, tilt], ...]`, one per
+/// frame); errors name `capture.json` and the key.
+pub fn capture_stage_angles(cap: &Capture) -> Result<Vec<Angles>> {
+    let path = cap.dir.join("capture.json");
+    let list = cap
+        .stage
+        .as_ref()
+        .and_then(|s| s["angles_deg"].as_array())
+        .ok_or_else(|| {
+            Error::input(
+                &path,
+                "no \"stage.angles_deg\": the frames have no recorded stage angles (captured without a stage, or imported without --stage-log)",
+            )
+        })?;
+    if list.len() != cap.frames.len() {
+        return Err(Error::input(
+            &path,
+            format!(
+                "\"stage.angles_deg\" has {} entries for {} frames",
+                list.len(),
+                cap.frames.len()
+            ),
+        ));
+    }
+    list.iter()
+        .enumerate()
+        .map(|(i, v)| {
+            let a = v
+                .as_array()
+                .filter(|a| a.len() == 2)
+                .and_then(|a| Some((a[0].as_f64()?, a[1].as_f64()?)))
+                .filter(|(p, t)| p.is_finite() && t.is_finite())
+                .ok_or_else(|| {
+                    Error::input(
+                        &path,
+                        format!("\"stage.angles_deg[{i}]\" must be [pan, tilt] in degrees"),
+                    )
+                })?;
+            Ok(Angles::new(a.0, a.1))
+        })
+        .collect()
+}
+
 /// Registers a capture folder in place: frame 0's pose by `first`, then tracking; writes every
 /// frame's `object_to_world` and `stage.registration` (a summary and per-frame report) into
-/// `capture.json` (atomically). Returns the registration.
+/// `capture.json` (atomically). With [`MountRefinement::Refine`] the registration only
+/// calibrates the mount: the poses written are those of the recorded stage angles placed by
+/// the fitted mount, `stage.mount` holds it with the fit's residuals, and
+/// `stage.pose_source.mount_calibrated` becomes true. Returns the registration (with the
+/// mount fit, when made).
 pub fn register_capture(
     dir: &Path,
     first: &FirstPose,
     opts: &RegisterOptions,
+    mount: &MountRefinement,
     progress: impl FnMut(usize, Mat4),
 ) -> Result<Registration> {
     let mut cap = Capture::load(dir)?;
+    // Checked before the (long) tracking.
+    let angles = match mount {
+        MountRefinement::Off => None,
+        MountRefinement::Refine { .. } => Some(capture_stage_angles(&cap)?),
+    };
     let mesh = Mesh::load(&cap.mesh_path())?;
     let k = Pinhole::of(&cap.camera)?;
     let (first_pose, pnp_rms) = match first {
@@ -1998,7 +2069,7 @@ pub fn register_capture(
         }
     };
     let n = cap.frames.len();
-    let reg = register_sequence(
+    let mut reg = register_sequence(
         &cap.camera,
         &mesh,
         n,
@@ -2010,7 +2081,23 @@ pub fn register_capture(
         },
         progress,
     )?;
-    for (f, p) in cap.frames.iter_mut().zip(&reg.poses) {
+    let mut written = reg.poses.clone();
+    if let (Some(angles), MountRefinement::Refine { start }) = (&angles, mount) {
+        // Translations are compared in units of the object's size, like the rotations in
+        // radians (a point on its surface moves by about that much).
+        let c = mesh.positions.iter().map(|p| p.as_dvec3()).sum::<DVec3>()
+            / mesh.positions.len().max(1) as f64;
+        let radius = mesh
+            .positions
+            .iter()
+            .map(|p| (p.as_dvec3() - c).length())
+            .fold(0.0, f64::max);
+        let registered: Vec<DMat4> = reg.poses.iter().map(|p| p.as_dmat4()).collect();
+        let fit = fit_mount(angles, &registered, radius, start.as_deref())?;
+        written = angles.iter().map(|a| fit.mount.pose(a).as_mat4()).collect();
+        reg.mount = Some(fit);
+    }
+    for (f, p) in cap.frames.iter_mut().zip(&written) {
         f.object_to_world = *p;
     }
     let mut summary = reg.summary_json();
@@ -2034,8 +2121,27 @@ pub fn register_capture(
         stage = json!({ "previous": stage });
     }
     stage["registration"] = summary;
-    if stage.get("pose_source").is_some() {
-        stage["pose_source"]["poses"] = json!("registered");
+    match (&reg.mount, mount) {
+        (Some(fit), MountRefinement::Refine { start }) => {
+            let mut m = fit.mount.to_json();
+            m["fit"] = fit.summary_json();
+            m["start"] = json!(if start.is_some() {
+                "given mount"
+            } else {
+                "closed form"
+            });
+            stage["mount"] = m;
+            stage["pose_source"] = json!({
+                "poses": "stage+mount",
+                "mount_calibrated": true,
+                "note": "object_to_world = stage_to_world * R_y(pan) R_x(tilt) * object_to_platform of the reported angles; the mount fitted to the registered poses (stage.mount.fit: residuals)",
+            });
+        }
+        _ => {
+            if stage.get("pose_source").is_some() {
+                stage["pose_source"]["poses"] = json!("registered");
+            }
+        }
     }
     cap.stage = Some(stage);
     cap.save(dir)?;
@@ -2068,6 +2174,23 @@ pub fn synthetic_textured_sequence(
     noise: f32,
     seed: u64,
 ) -> Result<(Camera, Mesh, Vec<GrayImage>, Vec<Mat4>)> {
+    let plan = afm_core::synth::RotationPlan::Axes(2);
+    let truth: Vec<Mat4> = (0..frames)
+        .map(|f| Mat4::from_quat(plan.rotation(f, plan_frames)))
+        .collect();
+    let (camera, mesh, imgs) = synthetic_textured_frames(size, &truth, noise, seed)?;
+    Ok((camera, mesh, imgs, truth))
+}
+
+/// The textured sphere of [`synthetic_textured_sequence`] rendered at the given
+/// object-to-world `poses` (the object's centre should stay near the world origin, where the
+/// camera looks from 3.6 units down +Z).
+pub fn synthetic_textured_frames(
+    size: u32,
+    poses: &[Mat4],
+    noise: f32,
+    seed: u64,
+) -> Result<(Camera, Mesh, Vec<GrayImage>)> {
     use afm_core::synth::{
         MaterialLayout, MaterialParams, NdfFamily, Rng, RotationPlan, SynthScene,
     };
@@ -2121,7 +2244,7 @@ pub fn synthetic_textured_sequence(
         }),
         camera,
         plan: RotationPlan::Axes(2),
-        frames: plan_frames,
+        frames: poses.len(),
         centre_world: Vec3::ZERO,
         shading_points: (512, 256),
         samples_per_axis: 3,
@@ -2141,10 +2264,8 @@ pub fn synthetic_textured_sequence(
     };
     let lighting = afm_core::integral::Lighting::new(scene.environment.clone());
     let mut noise_rng = Rng::new(seed);
-    let mut imgs = Vec::with_capacity(frames);
-    let mut truth = Vec::with_capacity(frames);
-    for f in 0..frames {
-        let pose = Mat4::from_quat(scene.plan.rotation(f, plan_frames));
+    let mut imgs = Vec::with_capacity(poses.len());
+    for &pose in poses {
         let rad = afm_core::render::shade_points(
             &surface,
             &lighting,
@@ -2164,9 +2285,8 @@ pub fn synthetic_textured_sequence(
             })
             .collect();
         imgs.push(tracking_gray(size, size, &noisy));
-        truth.push(pose);
     }
-    Ok((camera, mesh, imgs, truth))
+    Ok((camera, mesh, imgs))
 }
 
 #[cfg(test)]
@@ -2383,6 +2503,185 @@ mod tests {
         );
     }
 
+    /// Writes `imgs` (tracking gray, sRGB-encoded) as a linear EXR capture folder with
+    /// identity placeholder poses and the `stage` record given.
+    fn write_capture(dir: &Path, cam: &Camera, mesh: &Mesh, imgs: &[GrayImage], stage: Value) {
+        mesh.write_obj(&dir.join("mesh.obj")).unwrap();
+        let mut frames = Vec::new();
+        for (i, g) in imgs.iter().enumerate() {
+            let path = format!("frames/{i:05}.exr");
+            let data = g
+                .data
+                .iter()
+                .map(|v| [afm_core::io::srgb_decode(*v); 3])
+                .collect();
+            let img = afm_core::io::RgbImage {
+                width: g.width,
+                height: g.height,
+                data,
+            };
+            afm_core::io::write_exr_rgb(&dir.join(&path), &img).unwrap();
+            frames.push(afm_core::capture::Frame {
+                file_path: path,
+                object_to_world: Mat4::IDENTITY,
+                time_s: None,
+                mask_path: None,
+            });
+        }
+        Capture {
+            dir: dir.to_path_buf(),
+            camera: *cam,
+            mesh: "mesh.obj".into(),
+            color: afm_core::capture::ColorEncoding::Linear,
+            exposure: 1.0,
+            frames,
+            stage: Some(stage),
+            truth: None,
+        }
+        .save(dir)
+        .unwrap();
+    }
+
+    /// A stage capture with a known mount: a pan sweep at tilt -25, the tilt turned to +25,
+    /// a pan sweep back, 3 deg per frame; the object tilted and off-centre on the platform
+    /// and the stage's axes a few degrees off the world's. Registration from the true first
+    /// pose, then the mount fitted from a start perturbed by 3 degrees and 0.03 units.
+    #[test]
+    fn mount_refined_by_registration_recovers_the_mount_and_beats_the_registration() {
+        use crate::mount::Mount;
+        let mut angles = Vec::new();
+        for i in 0..=40 {
+            angles.push(Angles::new(-60.0 + 3.0 * i as f64, -25.0));
+        }
+        for i in 1..=16 {
+            angles.push(Angles::new(60.0, -25.0 + 3.125 * i as f64));
+        }
+        for i in 1..=40 {
+            angles.push(Angles::new(60.0 - 3.0 * i as f64, 25.0));
+        }
+        let rt = |axis: DVec3, deg: f64, t: DVec3| {
+            DMat4::from_rotation_translation(
+                glam::DQuat::from_axis_angle(axis.normalize(), deg.to_radians()),
+                t,
+            )
+        };
+        let truth = Mount {
+            stage_to_world: rt(
+                DVec3::new(1.0, 0.0, 0.3),
+                4.0,
+                DVec3::new(0.02, -0.04, 0.03),
+            ),
+            object_to_platform: rt(
+                DVec3::new(0.3, 1.0, -0.5),
+                70.0,
+                DVec3::new(0.05, 0.03, -0.04),
+            ),
+        };
+        let poses: Vec<Mat4> = angles.iter().map(|a| truth.pose(a).as_mat4()).collect();
+        let (cam, mesh, imgs) = synthetic_textured_frames(192, &poses, 0.01, 8).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let stage = json!({
+            "kind": "step-and-shoot",
+            "angles_deg": angles.iter().map(|a| [a.pan_deg, a.tilt_deg]).collect::<Vec<_>>(),
+            "pose_source": {"poses": "stage", "mount_calibrated": false},
+        });
+        write_capture(dir.path(), &cam, &mesh, &imgs, stage);
+        let start = Mount {
+            stage_to_world: rt(DVec3::new(0.2, 0.9, 0.1), 3.0, DVec3::new(0.03, 0.0, -0.02))
+                * truth.stage_to_world,
+            object_to_platform: rt(DVec3::new(-0.7, 0.1, 0.6), 3.0, DVec3::new(0.0, -0.03, 0.0))
+                * truth.object_to_platform,
+        };
+        let reg = register_capture(
+            dir.path(),
+            &FirstPose::Pose(poses[0]),
+            &RegisterOptions::default(),
+            &MountRefinement::Refine {
+                start: Some(Box::new(start)),
+            },
+            |_, _| {},
+        )
+        .unwrap();
+        let fit = reg.mount.expect("mount fit");
+        let reg_err = rotation_errors(&reg.poses, &poses);
+        let back = Capture::load(dir.path()).unwrap();
+        let written: Vec<Mat4> = back.frames.iter().map(|f| f.object_to_world).collect();
+        let mount_err = rotation_errors(&written, &poses);
+        let mean = |e: &[f64]| e.iter().sum::<f64>() / e.len() as f64;
+        let max = |e: &[f64]| e.iter().copied().fold(0.0, f64::max);
+        let rot =
+            |a: &DMat4, b: &DMat4| rotation_angle_deg(DMat3::from_mat4(*a), DMat3::from_mat4(*b));
+        let s_err = rot(&fit.mount.stage_to_world, &truth.stage_to_world);
+        let m_err = rot(&fit.mount.object_to_platform, &truth.object_to_platform);
+        let t_err = |a: &DMat4, b: &DMat4| (a.w_axis - b.w_axis).truncate().length();
+        eprintln!(
+            "mount: stage {s_err:.3} deg / {:.4}, object {m_err:.3} deg / {:.4} off; fit rms {:.3} deg, {:.4}; registration mean {:.3} max {:.3} deg, mount poses mean {:.3} max {:.3} deg",
+            t_err(&fit.mount.stage_to_world, &truth.stage_to_world),
+            t_err(&fit.mount.object_to_platform, &truth.object_to_platform),
+            fit.rms_rotation_deg,
+            fit.rms_translation,
+            mean(&reg_err),
+            max(&reg_err),
+            mean(&mount_err),
+            max(&mount_err)
+        );
+        // The start was 3 degrees off each; the fit averages the registration's per-frame
+        // errors (mean ~0.2 deg, partly correlated along the sequence) over 97 frames, so it
+        // should land within a fraction of them: 0.25 deg allows the correlated part.
+        assert!(
+            s_err < 0.25 && m_err < 0.25,
+            "stage {s_err} object {m_err} deg off"
+        );
+        assert!(
+            t_err(&fit.mount.stage_to_world, &truth.stage_to_world) < 0.02
+                && t_err(&fit.mount.object_to_platform, &truth.object_to_platform) < 0.02,
+            "{:?}",
+            fit.mount
+        );
+        assert!(fit.several_axes);
+        assert!(mean(&mount_err) < mean(&reg_err), "mount poses not better");
+        assert!(max(&mount_err) < max(&reg_err));
+        // The poses written are the mount's, and the record says so.
+        for (a, w) in angles.iter().zip(&written) {
+            assert!(w.abs_diff_eq(fit.mount.pose(a).as_mat4(), 1e-5));
+        }
+        let st = back.stage.unwrap();
+        assert_eq!(st["pose_source"]["mount_calibrated"], true);
+        assert_eq!(st["pose_source"]["poses"], "stage+mount");
+        assert_eq!(st["mount"]["start"], "given mount");
+        assert!(st["mount"]["fit"]["rms_rotation_deg"].as_f64().unwrap() < 1.0);
+        // Without a start, the closed form lands in the same minimum.
+        let registered: Vec<DMat4> = reg.poses.iter().map(|p| p.as_dmat4()).collect();
+        let free = crate::mount::fit_mount(&angles, &registered, 1.0, None).unwrap();
+        for a in [angles[0], angles[50], angles[96]] {
+            let d = rotation_angle_deg(
+                DMat3::from_mat4(free.mount.pose(&a)),
+                DMat3::from_mat4(fit.mount.pose(&a)),
+            );
+            assert!(d < 0.01, "{d}");
+        }
+    }
+
+    #[test]
+    fn refining_a_mount_needs_stage_angles() {
+        let (cam, mesh, imgs, truth) = synthetic_textured_sequence(96, 360, 3, 0.01, 2).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        write_capture(dir.path(), &cam, &mesh, &imgs, json!({"kind": "video"}));
+        let e = register_capture(
+            dir.path(),
+            &FirstPose::Pose(truth[0]),
+            &RegisterOptions::default(),
+            &MountRefinement::Refine { start: None },
+            |_, _| {},
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("capture.json") && e.contains("stage.angles_deg"),
+            "{e}"
+        );
+    }
+
     #[test]
     fn register_capture_from_correspondences_writes_the_poses() {
         let (cam, mesh, imgs, truth) = synthetic_textured_sequence(192, 360, 16, 0.01, 2).unwrap();
@@ -2443,6 +2742,7 @@ mod tests {
             dir.path(),
             &FirstPose::Correspondences(marks),
             &RegisterOptions::default(),
+            &MountRefinement::Off,
             |_, _| {},
         )
         .unwrap();
