@@ -649,3 +649,284 @@ fn capture_step_and_shoot_on_the_sim_stage_resumes_without_duplicates() {
     ]);
     assert!(err.contains("frame 0"), "{err}");
 }
+
+/// A 10 fps, 8-frame H.264 test video and the intrinsics and mesh to import it with.
+fn test_video(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    let video = dir.join("test.mp4");
+    let st = Command::new("ffmpeg")
+        .args([
+            "-v",
+            "error",
+            "-f",
+            "lavfi",
+            "-i",
+            "testsrc=size=64x48:rate=10",
+            "-frames:v",
+            "8",
+        ])
+        .args(["-c:v", "libx264", "-pix_fmt", "yuv444p"])
+        .arg(&video)
+        .status()
+        .expect("ffmpeg must be installed (apt-get install ffmpeg)");
+    assert!(st.success());
+    let intr = dir.join("intrinsics.json");
+    afm_capture::calibrate::Intrinsics {
+        w: 64,
+        h: 48,
+        fl_x: 60.0,
+        fl_y: 60.0,
+        cx: 32.0,
+        cy: 24.0,
+        k1: 0.0,
+        k2: 0.0,
+    }
+    .save(&intr, None, None)
+    .unwrap();
+    let mesh = dir.join("m.obj");
+    afm_core::mesh::Mesh::uv_sphere(1.0, 6, 12)
+        .write_obj(&mesh)
+        .unwrap();
+    (video, intr, mesh)
+}
+
+/// Continuous capture on the simulated stage, then the video merged with its log: each
+/// frame gets the angles the stage reported at its time (shifted by the offset), placed by
+/// the mount file.
+#[test]
+fn continuous_capture_log_merges_with_a_video_through_a_mount() {
+    use afm_capture::mount::Mount;
+    use glam::{DMat4, DQuat, DVec3};
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let err = {
+        let o = afm(&[
+            "capture",
+            "--stage",
+            "sim",
+            "--plan",
+            "axes=2,frames=8",
+            "--continuous",
+            "--speed",
+            "100",
+            "--sample-ms",
+            "20",
+            "--out",
+            s(&out),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    assert!(
+        err.contains("waypoint 4/4 reached") && err.contains("samples"),
+        "{err}"
+    );
+    let log_path = out.join("stage_log.csv");
+    let log = afm_capture::video::StageLog::load(&log_path, 0.0).unwrap();
+    assert!(log.samples.windows(2).all(|w| w[1].0 > w[0].0));
+    // A second run never overwrites the log.
+    let again = fails(&[
+        "capture",
+        "--stage",
+        "sim",
+        "--continuous",
+        "--out",
+        s(&out),
+    ]);
+    assert!(
+        again.contains("stage_log.csv") && again.contains("exists"),
+        "{again}"
+    );
+
+    let (video, intr, mesh) = test_video(dir.path());
+    let mount = Mount {
+        stage_to_world: DMat4::from_rotation_translation(
+            DQuat::from_rotation_x(0.1),
+            DVec3::new(0.0, 0.0, 4.0),
+        ),
+        object_to_platform: DMat4::from_rotation_translation(
+            DQuat::from_rotation_y(0.5),
+            DVec3::new(0.05, 0.0, 0.0),
+        ),
+    };
+    let mount_path = dir.path().join("mount.json");
+    mount.save(&mount_path, None).unwrap();
+    let cap = dir.path().join("cap");
+    // The video started 1 s after the log: a frame at t is at log time t + 1.
+    ok(&[
+        "import-video",
+        s(&video),
+        "--mesh",
+        s(&mesh),
+        "--camera",
+        s(&intr),
+        "--out",
+        s(&cap),
+        "--stage-log",
+        s(&log_path),
+        "--stage-offset",
+        "-1.0",
+        "--mount",
+        s(&mount_path),
+    ]);
+    let c = afm_core::capture::Capture::load(&cap).unwrap();
+    assert_eq!(c.frames.len(), 8);
+    // From log time 0.6 s to 3.18 s the stage slews from pan 0 to the first waypoint at its
+    // own 50 deg/s with the tilt already there (-583 steps of 185.1428"): pan = -50 t.
+    let tilt = -583.0 * 185.1428 / 3600.0;
+    for (k, f) in c.frames.iter().enumerate() {
+        let t_log = k as f64 / 10.0 + 1.0;
+        let a = afm_capture::Angles::new(-50.0 * t_log, tilt);
+        let want = mount.pose(&a).as_mat4();
+        assert!(
+            f.object_to_world.abs_diff_eq(want, 1e-4),
+            "frame {k}: {:?} vs {want:?}",
+            f.object_to_world
+        );
+    }
+    let v = read_json(&cap.join("capture.json"));
+    assert_eq!(v["stage"]["pose_source"]["mount_calibrated"], true);
+    assert_eq!(
+        v["stage"]["pose_source"]["angles_deg"]
+            .as_array()
+            .unwrap()
+            .len(),
+        8
+    );
+    // Frames outside the log have no pose: refused, naming the frame.
+    let err = fails(&[
+        "import-video",
+        s(&video),
+        "--mesh",
+        s(&mesh),
+        "--camera",
+        s(&intr),
+        "--out",
+        s(&dir.path().join("cap2")),
+        "--stage-log",
+        s(&log_path),
+        "--stage-offset",
+        "100",
+    ]);
+    assert!(
+        err.contains("frame 0") && err.contains("outside the stage log"),
+        "{err}"
+    );
+}
+
+/// `afm register --refine-mount` on a turntable capture with recorded angles: the mount is
+/// fitted, written to the capture and to a mount file, and the poses follow the angles.
+#[test]
+fn register_refine_mount_writes_the_mount_and_stage_poses() {
+    use afm_capture::mount::Mount;
+    use glam::{DMat4, DQuat, DVec3, Mat4};
+    let angles: Vec<afm_capture::Angles> = (0..24)
+        .map(|i| afm_capture::Angles::pan(3.0 * i as f64))
+        .collect();
+    let truth = Mount {
+        stage_to_world: DMat4::from_rotation_translation(DQuat::from_rotation_x(0.6), DVec3::ZERO),
+        object_to_platform: DMat4::from_rotation_translation(
+            DQuat::from_rotation_z(0.3),
+            DVec3::new(0.0, 0.0, 0.03),
+        ),
+    };
+    let poses: Vec<Mat4> = angles.iter().map(|a| truth.pose(a).as_mat4()).collect();
+    let (cam, mesh, imgs) =
+        afm_capture::register::synthetic_textured_frames(160, &poses, 0.01, 4).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let capdir = dir.path().join("cap");
+    std::fs::create_dir_all(capdir.join("frames")).unwrap();
+    mesh.write_obj(&capdir.join("mesh.obj")).unwrap();
+    let mut frames = Vec::new();
+    for (i, g) in imgs.iter().enumerate() {
+        let path = format!("frames/{i:05}.exr");
+        let data = g
+            .data
+            .iter()
+            .map(|v| [afm_core::io::srgb_decode(*v); 3])
+            .collect();
+        afm_core::io::write_exr_rgb(
+            &capdir.join(&path),
+            &afm_core::io::RgbImage {
+                width: g.width,
+                height: g.height,
+                data,
+            },
+        )
+        .unwrap();
+        frames.push(afm_core::capture::Frame {
+            file_path: path,
+            object_to_world: Mat4::IDENTITY,
+            time_s: None,
+            mask_path: None,
+        });
+    }
+    afm_core::capture::Capture {
+        dir: capdir.clone(),
+        camera: cam,
+        mesh: "mesh.obj".into(),
+        color: afm_core::capture::ColorEncoding::Linear,
+        exposure: 1.0,
+        frames,
+        stage: Some(serde_json::json!({
+            "angles_deg": angles.iter().map(|a| [a.pan_deg, a.tilt_deg]).collect::<Vec<_>>(),
+            "pose_source": {"poses": "stage", "mount_calibrated": false},
+        })),
+        truth: None,
+    }
+    .save(&capdir)
+    .unwrap();
+    let first = dir.path().join("first.json");
+    let rows: Vec<Vec<f32>> = (0..4)
+        .map(|r| poses[0].row(r).to_array().to_vec())
+        .collect();
+    std::fs::write(
+        &first,
+        serde_json::json!({ "object_to_world": rows }).to_string(),
+    )
+    .unwrap();
+    let mount_out = dir.path().join("mount.json");
+    let stdout = ok(&[
+        "register",
+        s(&capdir),
+        "--first-pose",
+        s(&first),
+        "--refine-mount",
+        "--mount-out",
+        s(&mount_out),
+    ]);
+    assert!(
+        stdout.contains("mount refined over 24 frames") && stdout.contains("one rotation axis"),
+        "{stdout}"
+    );
+    let m = Mount::load(&mount_out).unwrap();
+    let c = afm_core::capture::Capture::load(&capdir).unwrap();
+    let mut worst = 0.0f64;
+    for ((f, a), p) in c.frames.iter().zip(&angles).zip(&poses) {
+        assert!(f.object_to_world.abs_diff_eq(m.pose(a).as_mat4(), 1e-5));
+        let r = glam::DMat3::from_mat4(f.object_to_world.as_dmat4()).transpose()
+            * glam::DMat3::from_mat4(p.as_dmat4());
+        let ang = glam::DQuat::from_mat3(&r).to_axis_angle().1;
+        worst = worst.max(ang.min(std::f64::consts::TAU - ang).to_degrees());
+    }
+    assert!(
+        worst < 1.0,
+        "mount poses off the truth by up to {worst} deg"
+    );
+    let v = read_json(&capdir.join("capture.json"));
+    assert_eq!(v["stage"]["pose_source"]["mount_calibrated"], true);
+    assert!(v["stage"]["mount"]["fit"]["rms_rotation_deg"]
+        .as_f64()
+        .is_some());
+    // Without recorded angles there is nothing to refine: refused before tracking.
+    let mut cap = afm_core::capture::Capture::load(&capdir).unwrap();
+    cap.stage = Some(serde_json::json!({"kind": "video"}));
+    cap.save(&capdir).unwrap();
+    let err = fails(&[
+        "register",
+        s(&capdir),
+        "--first-pose",
+        s(&first),
+        "--refine-mount",
+    ]);
+    assert!(err.contains("stage.angles_deg"), "{err}");
+}

@@ -7,7 +7,7 @@ use std::time::Duration;
 use afm_capture::acquire::{append_record, read_records, ShootOptions};
 use afm_capture::calibrate::{calibrate_files, Board, Intrinsics};
 use afm_capture::register::{
-    load_pose, register_capture, Correspondences, FirstPose, RegisterOptions,
+    load_pose, register_capture, Correspondences, FirstPose, MountRefinement, RegisterOptions,
 };
 use afm_capture::video::{import_video, Crop, ImportOptions, StageLog, Transfer};
 use afm_capture::{open_stage, Angles};
@@ -91,8 +91,20 @@ pub struct CaptureArgs {
     pub plan: String,
     /// Shell command run per frame to take the picture; `{path}` is replaced by the image
     /// path afm wants (e.g. `gphoto2 --capture-image-and-download --filename {path}`).
-    #[arg(long)]
-    pub camera_cmd: String,
+    /// Required for step-and-shoot.
+    #[arg(long, required_unless_present = "continuous")]
+    pub camera_cmd: Option<String>,
+    /// Continuous mode: sweep through the plan without stopping while you film a video, and
+    /// log the stage's reported angles with timestamps to OUT/stage_log.csv, for
+    /// `afm import-video --stage-log`.
+    #[arg(long, conflicts_with_all = ["camera_cmd", "resume"])]
+    pub continuous: bool,
+    /// Continuous mode: sweep speed, degrees per second.
+    #[arg(long, default_value_t = 10.0)]
+    pub speed: f64,
+    /// Continuous mode: milliseconds between angle queries.
+    #[arg(long, default_value_t = 50)]
+    pub sample_ms: u64,
     /// Image file extension the camera command writes.
     #[arg(long, default_value = "jpg")]
     pub ext: String,
@@ -176,8 +188,121 @@ fn shell_quote(s: &str) -> String {
     format!("'{}'", s.replace('\'', "'\\''"))
 }
 
-/// Runs `afm capture` (step-and-shoot).
+/// Runs `afm capture --continuous`.
+fn capture_continuous(a: &CaptureArgs) -> anyhow::Result<()> {
+    use afm_capture::clock::{Clock, MonotonicClock, VirtualClock};
+    use afm_capture::continuous::{run_continuous, unix_now_s, ContinuousOptions, StageLogWriter};
+    let mut stages = Stages::default();
+    stages.start("open");
+    let spec = afm_capture::StageSpec::parse(&a.stage)
+        .with_context(|| format!("cannot open stage {:?}", a.stage))?;
+    // A simulated stage without `realtime=1` runs on a virtual clock shared with the loop:
+    // the sweep takes no wall time and the log's times are the simulation's.
+    let virtual_clock = matches!(
+        spec,
+        afm_capture::StageSpec::Sim {
+            realtime: false,
+            ..
+        }
+    );
+    let clock: std::sync::Arc<dyn Clock> = if virtual_clock {
+        std::sync::Arc::new(VirtualClock::new())
+    } else {
+        std::sync::Arc::new(MonotonicClock::new())
+    };
+    let mut st = spec
+        .open_with_clock(virtual_clock.then(|| clock.clone()))
+        .with_context(|| format!("cannot open stage {:?}", a.stage))?;
+    let plan = parse_plan(&a.plan, st.as_ref())?;
+    for w in &plan.warnings {
+        eprintln!("warning: {w}");
+    }
+    let waypoints = plan.waypoints();
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create {}", a.out.display()))?;
+    let path = a.out.join("stage_log.csv");
+    if path.exists() {
+        bail!(
+            "{} exists: a continuous capture never overwrites its log; use another --out",
+            path.display()
+        );
+    }
+    let mut log = StageLogWriter::create(
+        &path,
+        &format!("stage {} ({}), plan {}", a.stage, st.port(), a.plan),
+        unix_now_s(),
+    )?;
+    let opts = ContinuousOptions {
+        speed_deg_per_s: Some(a.speed),
+        sample_interval: Duration::from_millis(a.sample_ms.max(1)),
+        move_timeout: Duration::from_secs_f64(a.move_timeout),
+        ..ContinuousOptions::default()
+    };
+    eprintln!(
+        "continuous capture: {} waypoints at {} deg/s{}; start the video now",
+        waypoints.len(),
+        a.speed,
+        if virtual_clock {
+            " (simulated stage on a virtual clock)"
+        } else {
+            ""
+        }
+    );
+    stages.start("sweep");
+    let n = waypoints.len();
+    let mut announced = vec![false; n];
+    let result = run_continuous(
+        st.as_mut(),
+        &waypoints,
+        &opts,
+        clock.as_ref(),
+        &mut log,
+        |wi, s| {
+            if !announced[wi] && s.angles.max_abs_diff(&waypoints[wi]) < 0.1 {
+                announced[wi] = true;
+                eprintln!(
+                    "  [{:7.1} s] waypoint {}/{n} reached: {}",
+                    s.time_s,
+                    wi + 1,
+                    s.angles
+                );
+            }
+        },
+    );
+    let summary = result.with_context(|| {
+        format!(
+            "continuous capture stopped; the {} samples logged so far are in {}",
+            log.samples(),
+            path.display()
+        )
+    })?;
+    eprintln!(
+        "logged {} samples over {:.1} s (pan {:.2} to {:.2} deg, tilt {:.2} to {:.2} deg) into {}; {}",
+        summary.samples,
+        summary.duration_s,
+        summary.pan_range_deg.0,
+        summary.pan_range_deg.1,
+        summary.tilt_range_deg.0,
+        summary.tilt_range_deg.1,
+        path.display(),
+        stages.summary()
+    );
+    eprintln!(
+        "next: afm import-video VIDEO --mesh MESH --camera INTRINSICS --stage-log {} --stage-offset S --out DIR, with S = log start - video start in seconds (e.g. -2.5 if filming began 2.5 s after the log; the log's wall-clock start is in its header)",
+        path.display()
+    );
+    Ok(())
+}
+
+/// Runs `afm capture` (step-and-shoot, or continuous with `--continuous`).
 pub fn capture(a: CaptureArgs) -> anyhow::Result<()> {
+    if a.continuous {
+        return capture_continuous(&a);
+    }
+    let camera_cmd = a
+        .camera_cmd
+        .clone()
+        .context("step-and-shoot needs --camera-cmd (or use --continuous)")?;
     let mut stages = Stages::default();
     stages.start("open");
     let mut st =
@@ -217,9 +342,7 @@ pub fn capture(a: CaptureArgs) -> anyhow::Result<()> {
         &opts,
         |i, _angles| {
             let path = frames_dir.join(format!("{i:05}.{}", a.ext));
-            let cmd = a
-                .camera_cmd
-                .replace("{path}", &shell_quote(&path.to_string_lossy()));
+            let cmd = camera_cmd.replace("{path}", &shell_quote(&path.to_string_lossy()));
             let out = std::process::Command::new("sh")
                 .arg("-c")
                 .arg(&cmd)
@@ -345,9 +468,16 @@ pub struct ImportVideoArgs {
     /// Stage-angle log (CSV `time_s,pan_deg[,tilt_deg]` on the video's clock).
     #[arg(long)]
     pub stage_log: Option<PathBuf>,
-    /// Seconds added to the stage log's times.
+    /// Seconds added to the stage log's times to put them on the video's clock: a frame at
+    /// video time t gets the angles logged at t - OFFSET (e.g. -2.5 when the video was
+    /// started 2.5 s after the log).
     #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
     pub stage_offset: f64,
+    /// Mount calibration (afm-mount/1, from `afm register --refine-mount --mount-out`)
+    /// placing the stage angles: pose = stage_to_world * R_y(pan) R_x(tilt) *
+    /// object_to_platform. Without it the mount is identity and uncalibrated.
+    #[arg(long, requires = "stage_log")]
+    pub mount: Option<PathBuf>,
 }
 
 /// Runs `afm import-video`.
@@ -364,6 +494,10 @@ pub fn import(a: ImportVideoArgs) -> anyhow::Result<()> {
         .as_deref()
         .map(|p| StageLog::load(p, a.stage_offset))
         .transpose()?;
+    if let Some(m) = &a.mount {
+        opts.mount = afm_capture::mount::Mount::load(m)?;
+        opts.mount_calibrated = true;
+    }
     stages.start("decode+write");
     let bar = progress(0, "import");
     let sum = import_video(&a.file, &a.out, &opts, |done, total| {
@@ -481,6 +615,17 @@ pub struct RegisterArgs {
     /// Most points tracked at once.
     #[arg(long, default_value_t = 200)]
     pub max_points: usize,
+    /// Where the capture has stage angles (`stage.angles_deg`), use the registration only to
+    /// calibrate the mount, and write the poses of the reported angles placed by it.
+    #[arg(long)]
+    pub refine_mount: bool,
+    /// Start the mount fit from this calibration (afm-mount/1) instead of a closed-form
+    /// estimate.
+    #[arg(long, requires = "refine_mount")]
+    pub mount: Option<PathBuf>,
+    /// Also write the refined mount to this file (afm-mount/1), for `afm import-video --mount`.
+    #[arg(long, requires = "refine_mount")]
+    pub mount_out: Option<PathBuf>,
 }
 
 /// Runs `afm register`.
@@ -506,9 +651,42 @@ pub fn register(a: RegisterArgs) -> anyhow::Result<()> {
         min_points: (a.max_points * 3 / 5).max(12),
         ..Default::default()
     };
+    let refinement = if a.refine_mount {
+        MountRefinement::Refine {
+            start: a
+                .mount
+                .as_deref()
+                .map(afm_capture::mount::Mount::load)
+                .transpose()?
+                .map(Box::new),
+        }
+    } else {
+        MountRefinement::Off
+    };
     let bar = progress(n, "track");
-    let reg = register_capture(&dir, &first, &opts, |i, _| bar.set_position(i as u64 + 1))?;
+    let reg = register_capture(&dir, &first, &opts, &refinement, |i, _| {
+        bar.set_position(i as u64 + 1)
+    })?;
     bar.finish_and_clear();
+    if let Some(fit) = &reg.mount {
+        println!(
+            "mount refined over {} frames: residual RMS {:.3} deg (max {:.3}), {:.4} (max {:.4}) in translation{}",
+            fit.frames,
+            fit.rms_rotation_deg,
+            fit.max_rotation_deg,
+            fit.rms_translation,
+            fit.max_translation,
+            if fit.several_axes {
+                ""
+            } else {
+                "; one rotation axis: the turn about it and the shift along it are not calibrated"
+            }
+        );
+        if let Some(out) = &a.mount_out {
+            fit.mount.save(out, Some(fit))?;
+            eprintln!("wrote the mount to {}", out.display());
+        }
+    }
     let s = reg.summary_json();
     println!(
         "{} frames registered: mean RMS {:.3} px (worst {:.3}), fewest inliers {}, {} re-detections, {:.1} deg turned",
@@ -516,7 +694,12 @@ pub fn register(a: RegisterArgs) -> anyhow::Result<()> {
         s["min_inliers"], s["redetections"], s["total_rotation_deg"].as_f64().unwrap_or(0.0)
     );
     eprintln!(
-        "wrote object_to_world per frame into {}; {}",
+        "wrote object_to_world per frame{} into {}; {}",
+        if reg.mount.is_some() {
+            " (stage angles + refined mount)"
+        } else {
+            ""
+        },
         dir.join("capture.json").display(),
         stages.summary()
     );
