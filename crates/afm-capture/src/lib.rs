@@ -4,8 +4,11 @@
 //! capture: one [`RotationStage`] trait with backends for a Directed Perception PTU-D46
 //! pan-tilt unit ([`ptu::PtuD46`]), a GRBL 1.1 turntable ([`grbl::Grbl`]) and an in-process
 //! simulation ([`sim::SimStage`]); a port-spec parser ([`open_stage`]); rotation plans
-//! ([`plan`]); and a step-and-shoot acquisition loop that can be resumed
-//! ([`acquire::step_and_shoot`]); camera calibration by Zhang's method ([`calibrate`]),
+//! ([`plan`]); a step-and-shoot acquisition loop that can be resumed
+//! ([`acquire::step_and_shoot`]) and a continuous one that logs the reported angles with
+//! timestamps while a video is filmed ([`continuous`], on the clocks of [`clock`]); the mount
+//! calibration that turns stage angles into poses ([`mount`]); camera calibration by Zhang's
+//! method ([`calibrate`]),
 //! video import through FFmpeg ([`video`]) and registration of the mesh to every frame,
 //! the paper's §5 ([`register`]), on small dense solvers ([`linalg`]).
 //!

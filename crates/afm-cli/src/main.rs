@@ -35,13 +35,15 @@ enum Command {
     Validate(cmd::validate::ValidateArgs),
     /// Drive a rotation stage: status, home, move (bring-up).
     Stage(cmd::capture::StageArgs),
-    /// Step-and-shoot capture with a rotation stage and a camera command (resumable).
+    /// Step-and-shoot capture with a rotation stage and a camera command (resumable), or a
+    /// continuous sweep logging the stage's angles while a video is filmed.
     Capture(cmd::capture::CaptureArgs),
     /// Import a video (via ffmpeg) as a capture folder: timestamps, crop, linearise, undistort.
     ImportVideo(cmd::capture::ImportVideoArgs),
     /// Calibrate a camera from checkerboard photos (Zhang's method, radial distortion).
     Calibrate(cmd::capture::CalibrateArgs),
-    /// Register the mesh to every frame of a capture (PnP, then Lucas-Kanade tracking).
+    /// Register the mesh to every frame of a capture (PnP, then Lucas-Kanade tracking); with
+    /// stage angles, calibrate the mount from it.
     Register(cmd::capture::RegisterArgs),
     /// The embedded default job: synthesise a patchwork sphere, reconstruct it, score it.
     Demo(DemoArgs),
