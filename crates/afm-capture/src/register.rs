@@ -1989,14 +1989,19 @@ pub enum MountRefinement {
     Refine { start: Option<Box<Mount>> },
 }
 
-/// The stage angles recorded in a capture's `stage.angles_deg` (`[[pan, tilt], ...]`, one per
-/// frame); errors name `capture.json` and the key.
+/// The stage angles recorded in a capture's `stage.angles_deg` (`afm capture`) or
+/// `stage.pose_source.angles_deg` (`afm import-video --stage-log`), `[[pan, tilt], ...]`, one
+/// per frame; errors name `capture.json` and the key.
 pub fn capture_stage_angles(cap: &Capture) -> Result<Vec<Angles>> {
     let path = cap.dir.join("capture.json");
     let list = cap
         .stage
         .as_ref()
-        .and_then(|s| s["angles_deg"].as_array())
+        .and_then(|s| {
+            s["angles_deg"]
+                .as_array()
+                .or_else(|| s["pose_source"]["angles_deg"].as_array())
+        })
         .ok_or_else(|| {
             Error::input(
                 &path,
@@ -2131,11 +2136,14 @@ pub fn register_capture(
                 "closed form"
             });
             stage["mount"] = m;
-            stage["pose_source"] = json!({
-                "poses": "stage+mount",
-                "mount_calibrated": true,
-                "note": "object_to_world = stage_to_world * R_y(pan) R_x(tilt) * object_to_platform of the reported angles; the mount fitted to the registered poses (stage.mount.fit: residuals)",
-            });
+            // Merged into the record, which may hold the angles themselves (video imports).
+            if !stage["pose_source"].is_object() {
+                stage["pose_source"] = json!({});
+            }
+            let ps = &mut stage["pose_source"];
+            ps["poses"] = json!("stage+mount");
+            ps["mount_calibrated"] = json!(true);
+            ps["note"] = json!("object_to_world = stage_to_world * R_y(pan) R_x(tilt) * object_to_platform of the reported angles; the mount fitted to the registered poses (stage.mount.fit: residuals)");
         }
         _ => {
             if stage.get("pose_source").is_some() {
@@ -2660,6 +2668,42 @@ mod tests {
             );
             assert!(d < 0.01, "{d}");
         }
+    }
+
+    #[test]
+    fn stage_angles_are_read_where_capture_and_import_record_them() {
+        let cap = |stage: Value| Capture {
+            dir: "/x".into(),
+            camera: camera(),
+            mesh: "m.obj".into(),
+            color: afm_core::capture::ColorEncoding::Linear,
+            exposure: 1.0,
+            frames: vec![
+                afm_core::capture::Frame {
+                    file_path: "a.exr".into(),
+                    object_to_world: Mat4::IDENTITY,
+                    time_s: None,
+                    mask_path: None,
+                };
+                2
+            ],
+            stage: Some(stage),
+            truth: None,
+        };
+        let a = capture_stage_angles(&cap(json!({"angles_deg": [[1.0, 2.0], [3.0, 4.0]]})));
+        assert_eq!(a.unwrap()[1], Angles::new(3.0, 4.0));
+        let b = capture_stage_angles(&cap(
+            json!({"pose_source": {"angles_deg": [[1.0, 2.0], [5.0, 6.0]]}}),
+        ));
+        assert_eq!(b.unwrap()[1], Angles::new(5.0, 6.0));
+        let e = capture_stage_angles(&cap(json!({"angles_deg": [[1.0, 2.0]]})))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("1 entries for 2 frames"), "{e}");
+        let e = capture_stage_angles(&cap(json!({"angles_deg": [[1.0], [2.0, "x"]]})))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("angles_deg[0]"), "{e}");
     }
 
     #[test]
