@@ -163,6 +163,23 @@ impl Error {
     }
 }
 
+/// Reads `path` as JSON; with `format`, its `"format"` key must equal it. Errors name the
+/// file.
+pub fn read_json(path: &std::path::Path, format: Option<&str>) -> Result<serde_json::Value> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::File {
+        path: path.to_path_buf(),
+        source: e,
+    })?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| Error::input(path, format!("not JSON: {e}")))?;
+    if let Some(f) = format {
+        if v["format"] != f {
+            return Err(Error::input(path, format!("\"format\" must be {f:?}")));
+        }
+    }
+    Ok(v)
+}
+
 /// Hex dump of at most the first 32 bytes, then a printable rendering, e.g.
 /// `ff fe 00 6a 75 6e 6b 0d 0a (9 bytes) "\xff\xfe\0junk\r\n"`.
 pub fn hex_excerpt(bytes: &[u8]) -> String {

@@ -139,18 +139,7 @@ impl Mount {
 
     /// Reads an `afm-mount/1` file; errors name the file and the key.
     pub fn load(path: &Path) -> Result<Mount> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::File {
-            path: path.to_path_buf(),
-            source: e,
-        })?;
-        let v: Value = serde_json::from_str(&text)
-            .map_err(|e| Error::input(path, format!("not JSON: {e}")))?;
-        if v["format"] != MOUNT_FORMAT {
-            return Err(Error::input(
-                path,
-                format!("\"format\" must be {MOUNT_FORMAT:?}"),
-            ));
-        }
+        let v = crate::error::read_json(path, Some(MOUNT_FORMAT))?;
         Ok(Mount {
             stage_to_world: read_rigid(path, &v, "stage_to_world")?,
             object_to_platform: read_rigid(path, &v, "object_to_platform")?,

@@ -153,18 +153,7 @@ pub struct Correspondences {
 impl Correspondences {
     /// Reads an `afm-correspondences/1` file; errors name the file and the key.
     pub fn load(path: &Path) -> Result<Correspondences> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::File {
-            path: path.to_path_buf(),
-            source: e,
-        })?;
-        let v: Value = serde_json::from_str(&text)
-            .map_err(|e| Error::input(path, format!("not JSON: {e}")))?;
-        if v["format"] != CORRESPONDENCES_FORMAT {
-            return Err(Error::input(
-                path,
-                format!("\"format\" must be {CORRESPONDENCES_FORMAT:?}"),
-            ));
-        }
+        let v = crate::error::read_json(path, Some(CORRESPONDENCES_FORMAT))?;
         let frame = match v.get("frame") {
             None => 0,
             Some(f) => f
@@ -223,12 +212,7 @@ impl Correspondences {
 
 /// Reads a pose file `{"object_to_world": [[..],[..],[..],[0,0,0,1]]}` (row-major).
 pub fn load_pose(path: &Path) -> Result<Mat4> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::File {
-        path: path.to_path_buf(),
-        source: e,
-    })?;
-    let v: Value =
-        serde_json::from_str(&text).map_err(|e| Error::input(path, format!("not JSON: {e}")))?;
+    let v = crate::error::read_json(path, None)?;
     let rows = v["object_to_world"]
         .as_array()
         .filter(|r| r.len() == 4)
