@@ -5,7 +5,7 @@
 //! miss the object are black):
 //!
 //! - [`render_shaded`] (`afm synth --shading samples`) shades every sample: the
-//!   svBRDF and the shading normal are interpolated from the surface points at the
+//!   svBRDF and the shading normal are interpolated from the camera-facing surface points at the
 //!   sample's surface position (bilinear in the atlas, barycentric over vertices; a blend
 //!   of BRDFs is evaluated as the blend of their radiances), and the trace integral of
 //!   eq. 6 is evaluated there. The surface is continuous, as a real object is, and a
@@ -179,6 +179,20 @@ impl<'a> PointInterpolator<'a> {
     }
 }
 
+/// Whether each point faces the camera at the pose. Points facing away have no radiance
+/// towards it: a sample on the visible surface next to the silhouette interpolates only the
+/// points that face the camera (weights renormalised), or its hidden neighbours would darken
+/// it.
+fn facing_points(points: &SurfacePoints, camera: &Camera, object_to_world: Mat4) -> Vec<bool> {
+    let rot = rotation_of(object_to_world);
+    (0..points.len())
+        .map(|p| {
+            let pw = object_to_world.transform_point3(points.position_object[p]);
+            (rot * points.normal_object[p]).dot(camera.direction_to_camera(pw)) > 0.0
+        })
+        .collect()
+}
+
 fn check_samples_per_axis(samples_per_axis: u32) -> crate::Result<()> {
     if samples_per_axis == 0 || samples_per_axis.is_multiple_of(2) {
         return Err(crate::Error::invalid(format!(
@@ -224,6 +238,7 @@ pub fn render_shaded(
     let mesh = surface.mesh;
     let gbuf: GBuffer = rasterize(mesh, object_to_world, camera, s);
     let interp = PointInterpolator::new(mesh, surface.points);
+    let facing = facing_points(surface.points, camera, object_to_world);
     let normals = surface
         .shading_normal_object
         .unwrap_or(&surface.points.normal_object);
@@ -249,9 +264,15 @@ pub fn render_shaded(
                         }
                         let bary = gbuf.barycentric[k];
                         interp.weights(tri, bary, &mut wts);
+                        wts.retain(|(p, _)| facing[*p as usize]);
+                        let wsum: f32 = wts.iter().map(|e| e.1).sum();
+                        if wsum <= 0.0 {
+                            continue;
+                        }
                         let mut n = Vec3::ZERO;
                         by_material.clear();
                         for &(p, wt) in &wts {
+                            let wt = wt / wsum;
                             n += normals[p as usize] * wt;
                             let m = surface.material_of_point[p as usize];
                             if m == u32::MAX {
@@ -325,16 +346,7 @@ pub fn render_image(
     let gbuf: GBuffer = rasterize(mesh, object_to_world, camera, s);
     let interp = PointInterpolator::new(mesh, points);
     let (w, h) = (camera.width, camera.height);
-    // Points facing away from the camera have no radiance towards it; a sample on the
-    // visible surface next to the silhouette interpolates only the points that face the
-    // camera (weights renormalised), or it would be darkened by its hidden neighbours.
-    let rot = rotation_of(object_to_world);
-    let facing: Vec<bool> = (0..points.len())
-        .map(|p| {
-            let pw = object_to_world.transform_point3(points.position_object[p]);
-            (rot * points.normal_object[p]).dot(camera.direction_to_camera(pw)) > 0.0
-        })
-        .collect();
+    let facing = facing_points(points, camera, object_to_world);
     let rows: Vec<(Vec<Vec3>, Vec<bool>)> = (0..h)
         .into_par_iter()
         .map(|y| {
@@ -444,5 +456,77 @@ mod tests {
         }
         assert!(interior > 300, "only {interior} interior pixels");
         assert_eq!(shaded.mask, interpolated.mask);
+    }
+
+    #[test]
+    fn both_shadings_follow_the_normal_under_a_linear_environment() {
+        // Under L(w) = a + b w_y a Lambertian point of normal n has radiance
+        // rho_d (a + 2/3 b n_y) (Funk-Hecke), so every pixel's value tells whether the
+        // renderer shaded it with the right (posed) normal. The expected value averages the
+        // analytic radiance over the pixel's samples at the mesh's own normals; the points
+        // interpolate normals of a 16x16 atlas, a few degrees off, hence the 2% tolerance.
+        let (a, b) = (1.0f32, 0.8f32);
+        let mesh = Mesh::uv_sphere(1.0, 24, 48);
+        let points = SurfacePoints::uv_atlas(&mesh, 16, 16).unwrap();
+        let rho_d = 0.5f32;
+        let materials = [Microfacet::new(
+            Vec3::splat(rho_d),
+            Vec3::ZERO,
+            TabulatedNdf::ggx(0.2),
+        )];
+        let material_of_point = vec![0u32; points.len()];
+        let surface = ShadedSurface {
+            mesh: &mesh,
+            points: &points,
+            materials: &materials,
+            material_of_point: &material_of_point,
+            shading_normal_object: None,
+        };
+        let env = Lighting::new(CubeMap::from_fn(32, |d| Vec3::splat(a + b * d.y)));
+        let camera = Camera::look_at_pinhole(Vec3::new(0.0, 0.0, 3.6), Vec3::ZERO, 48, 48, 0.75);
+        // A turn about X moves normals in y: an unposed normal would be caught.
+        let pose = Mat4::from_rotation_x(0.6);
+        let shaded = render_shaded(&surface, &env, &Prefiltered, &camera, pose, 3).unwrap();
+        let rad = shade_points(&surface, &env, &Prefiltered, &camera, pose).unwrap();
+        let interpolated = render_image(&mesh, &points, &rad, &camera, pose, 3).unwrap();
+        let gbuf = rasterize(&mesh, pose, &camera, 3);
+        let rot = rotation_of(pose);
+        let mut checked = 0;
+        for y in 0..48u32 {
+            for x in 0..48u32 {
+                let mut want = 0.0f32;
+                let mut full = true;
+                for sy in 0..3 {
+                    for sx in 0..3 {
+                        let k = gbuf.sample_index(3 * x + sx, 3 * y + sy);
+                        let tri = gbuf.triangle[k];
+                        if tri == u32::MAX {
+                            full = false;
+                            continue;
+                        }
+                        let idx = mesh.indices[tri as usize].map(|i| i as usize);
+                        let bc = gbuf.barycentric[k];
+                        let n = (mesh.normals[idx[0]] * (1.0 - bc.x - bc.y)
+                            + mesh.normals[idx[1]] * bc.x
+                            + mesh.normals[idx[2]] * bc.y)
+                            .normalize();
+                        want += rho_d * (a + 2.0 / 3.0 * b * (rot * n).y) / 9.0;
+                    }
+                }
+                if !full {
+                    continue;
+                }
+                checked += 1;
+                let i = (y * 48 + x) as usize;
+                for (name, img) in [("shaded", &shaded), ("interpolated", &interpolated)] {
+                    let got = img.radiance[i].x;
+                    assert!(
+                        (got - want).abs() < 0.02 * want,
+                        "{name}: pixel ({x}, {y}) is {got}, want {want}"
+                    );
+                }
+            }
+        }
+        assert!(checked > 300, "only {checked} interior pixels");
     }
 }
