@@ -53,7 +53,7 @@ pub struct OracleArgs {
     /// Surface points: `WxH` (must match the truth's) or `vertices`.
     #[arg(long, default_value = "32x32")]
     pub points: String,
-    /// Only these experiments (comma separated: albedo, ndf, lighting, init); the forward
+    /// Only these experiments (comma separated: albedo, ndf, refine, lighting, init); the forward
     /// model at the truth is always scored.
     #[arg(long, value_delimiter = ',')]
     pub only: Vec<String>,
@@ -103,6 +103,16 @@ fn oracle_cmd(a: OracleArgs) -> anyhow::Result<()> {
             traces.points.layout,
             truth_dir.display(),
             truth.layout
+        );
+    }
+    if let Some(bad) = a
+        .only
+        .iter()
+        .find(|e| !oracle::EXPERIMENTS.contains(&e.as_str()))
+    {
+        bail!(
+            "--only {bad}: no such experiment (choose from {})",
+            oracle::EXPERIMENTS.join(", ")
         );
     }
     let bars = Bars::new();

@@ -39,6 +39,22 @@ use serde::{Deserialize, Serialize};
 use std::time::Instant;
 pub use traces::TraceSet;
 
+/// The ratio of a Beckmann NDF's 95%-energy angle to its 50% angle (`sqrt(ln 20 / ln 2)`,
+/// from `tan^2 theta_e = -m^2 ln(1 - e)`).
+pub const BECKMANN_E95_PER_E50: f32 = 2.0782;
+
+/// The angle that stands for an NDF's bandwidth in the coarse-to-fine halt: its
+/// `energy` angle, or with `from_core` the smaller of that and the Beckmann-equivalent 95%
+/// angle of its core ([`Params::bandwidth_from_core`]).
+pub fn bandwidth_angle_rad(ndf: &TabulatedNdf, energy: f32, from_core: bool) -> f32 {
+    let e = ndf.energy_angle_rad(energy);
+    if from_core {
+        e.min(BECKMANN_E95_PER_E50 * ndf.energy_angle_rad(0.5))
+    } else {
+        e
+    }
+}
+
 /// Every parameter of the reconstruction; defaults are the paper's where it gives one.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct Params {
@@ -71,6 +87,22 @@ pub struct Params {
     /// Level the lighting is kept at between stages (bilinearly upsampled from the level
     /// solved), so sharp lobes are evaluated against a resolved map.
     pub lighting_store_n: usize,
+    /// Measure the BRDFs' bandwidth for the coarse-to-fine halt from the NDFs' half-energy
+    /// angle (scaled to the 95% angle of a Beckmann lobe with the same core) where that is
+    /// narrower than the 95%-energy angle itself (not in the paper). Heavy tails, true
+    /// (GGX) or fitted (a flat tail trades against the diffuse albedo and is barely
+    /// constrained by the data), push the 95% angle out while the core stays sharp; a
+    /// lighting halted at the tail's bandwidth cannot resolve the core.
+    pub bandwidth_from_core: bool,
+    /// Later iterations start the coarse-to-fine lighting solve at the finest level the
+    /// previous iteration solved, from the previous lighting, instead of at
+    /// `lighting_min_n` (not in the paper, which does not say where each iteration's solve
+    /// starts). Restarting at the coarsest level throws away the detail the previous
+    /// iteration resolved, and the fine levels, where each pass is short, may not rebuild
+    /// it. Off by default: measured, it made no difference on a GGX 0.05 sphere (whose
+    /// lighting halts at 8 texels per edge anyway) and raised the demo's relit error from
+    /// 19.1% to 19.5%.
+    pub lighting_warm_start: bool,
     /// Finest level used for edge detection and the NDF design.
     pub edge_max_n: usize,
     /// Algorithm 1 and eq. 16.
@@ -127,6 +159,8 @@ impl Default for Params {
             lighting_min_n: 8,
             lighting_floor_n: 8,
             lighting_store_n: 64,
+            lighting_warm_start: false,
+            bandwidth_from_core: true,
             edge_max_n: 32,
             walk: lighting::WalkParams::default(),
             lighting_points: 3000,
@@ -553,7 +587,13 @@ impl<'a> Solver<'a> {
             .points
             .iter()
             .filter(|p| p.seen && p.crossed_edge)
-            .map(|p| p.ndf().energy_angle_rad(self.params.bandwidth_energy))
+            .map(|p| {
+                bandwidth_angle_rad(
+                    &p.ndf(),
+                    self.params.bandwidth_energy,
+                    self.params.bandwidth_from_core,
+                )
+            })
             .collect();
         let a = percentile(angles, 0.1).max(1e-3);
         // A texel edge of a / 2 (incoming-direction lobes are about twice as wide as the
@@ -611,6 +651,16 @@ impl<'a> Solver<'a> {
         }
         let finest = self.lighting_finest_n(ck);
         let mut n = self.params.lighting_min_n.min(finest);
+        if self.params.lighting_warm_start && iteration > 1 {
+            let previous = ck
+                .history
+                .last()
+                .and_then(|h| h.lighting_levels.last())
+                .map(|l| l.n);
+            if let Some(prev) = previous {
+                n = prev.clamp(n, finest);
+            }
+        }
         let mut env = start.resampled(n);
         let mut stats = Vec::new();
         let sigma = 0.5
@@ -1118,5 +1168,40 @@ mod tests {
         assert_eq!(percentile(vec![3.0, 1.0, 2.0], 0.0), 1.0);
         assert_eq!(percentile(vec![3.0, 1.0, 2.0], 0.5), 2.0);
         assert_eq!(percentile(vec![3.0, 1.0, 2.0], 1.0), 3.0);
+    }
+
+    #[test]
+    fn bandwidth_from_core_keeps_beckmann_and_narrows_heavy_tails() {
+        // The tables hold 99.5% of the energy and are renormalised, so their `e` angle is
+        // the analytic lobe's `0.995 e` angle.
+        let at = |e: f32| e * crate::ndf::DEFAULT_ENERGY_FRACTION;
+        // Beckmann: tan^2 theta_e = -m^2 ln(1 - e), so the core-based angle is the 95%
+        // angle itself (to the table's accuracy).
+        for m in [0.05f32, 0.2, 0.4] {
+            let ndf = TabulatedNdf::beckmann(m);
+            let e95 = bandwidth_angle_rad(&ndf, 0.95, false);
+            let core = bandwidth_angle_rad(&ndf, 0.95, true);
+            let analytic = (-m * m * (1.0 - at(0.95)).ln()).sqrt().atan();
+            assert!(
+                (e95 / analytic - 1.0).abs() < 0.03,
+                "m {m}: e95 {e95} vs {analytic}"
+            );
+            assert!(core / e95 > 0.95, "m {m}: core {core} vs e95 {e95}");
+        }
+        // GGX: tan^2 theta_e = alpha^2 e / (1 - e), so the 95% angle is sqrt(19) times
+        // the 50% angle; the core-based angle is 2.08 / sqrt(19) of it.
+        let ndf = TabulatedNdf::ggx(0.05);
+        let e95 = bandwidth_angle_rad(&ndf, 0.95, false);
+        let core = bandwidth_angle_rad(&ndf, 0.95, true);
+        let analytic = (0.05f32 * (at(0.95) / (1.0 - at(0.95))).sqrt()).atan();
+        assert!(
+            (e95 / analytic - 1.0).abs() < 0.03,
+            "GGX e95 {e95} vs {analytic}"
+        );
+        let expect = BECKMANN_E95_PER_E50 * 0.05f32.atan();
+        assert!(
+            (core / expect - 1.0).abs() < 0.1,
+            "GGX core {core} vs {expect}"
+        );
     }
 }

@@ -163,6 +163,9 @@ pub fn push_material_errors(
     put("valid points", Some(valid));
 }
 
+/// The experiments [`run`] knows, in the order it runs them.
+pub const EXPERIMENTS: [&str; 5] = ["albedo", "ndf", "refine", "lighting", "init"];
+
 /// Runs the oracle experiments and returns the table.
 pub fn run(
     solver: &Solver,
@@ -221,6 +224,19 @@ pub fn run(
         solver.albedo_stage(&mut ck);
         let e = "NDF + refine + albedo | true lighting";
         given_lighting = Some(solver.maps_of(&ck));
+        push_material_errors(&mut rows, e, truth, &solver.maps_of(&ck));
+        row(&mut rows, e, "objective", solver.objective(&ck));
+    }
+    if on("refine") {
+        // 3b. The intensity-domain refinement alone, started from the true NDFs, under the
+        // true lighting: whatever it changes, the data allowed (or preferred) it.
+        progress.message("oracle: refinement | true NDF, true lighting");
+        let mut ck = truth_ck.clone();
+        solver.refine_stage(&mut ck, None);
+        let e = "refine from truth | true lighting";
+        push_material_errors(&mut rows, e, truth, &solver.maps_of(&ck));
+        solver.albedo_stage(&mut ck);
+        let e = "refine from truth + albedo | true lighting";
         push_material_errors(&mut rows, e, truth, &solver.maps_of(&ck));
         row(&mut rows, e, "objective", solver.objective(&ck));
     }
