@@ -99,7 +99,8 @@ pub struct SynthArgs {
     pub spp: u32,
     /// `points`: shade each surface point and interpolate the radiance (fast; neighbours'
     /// highlights bleed into each other's traces); `samples`: shade every pixel sample with
-    /// the interpolated material (a continuous surface; about 100 times slower).
+    /// the interpolated material (a continuous surface; about 40 times slower at `--spp 1`,
+    /// 200 times at 3).
     #[arg(long, default_value = "points", value_parser = ["points", "samples"])]
     pub shading: String,
     /// Seed of the noise and perturbations.
