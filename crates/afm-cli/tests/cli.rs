@@ -930,3 +930,17 @@ fn register_refine_mount_writes_the_mount_and_stage_poses() {
     ]);
     assert!(err.contains("stage.angles_deg"), "{err}");
 }
+
+#[test]
+fn oracle_refuses_an_unknown_experiment_before_reading_anything() {
+    // The capture does not exist: the name check must come first and say what is valid.
+    let err = fails(&[
+        "validate",
+        "oracle",
+        "/nonexistent/capture",
+        "--only",
+        "ndf,refin",
+    ]);
+    assert!(err.contains("--only refin"), "{err}");
+    assert!(err.contains("albedo, ndf, refine, lighting, init"), "{err}");
+}

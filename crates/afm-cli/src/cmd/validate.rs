@@ -53,8 +53,8 @@ pub struct OracleArgs {
     /// Surface points: `WxH` (must match the truth's) or `vertices`.
     #[arg(long, default_value = "32x32")]
     pub points: String,
-    /// Only these experiments (comma separated: albedo, ndf, refine, lighting, init); the forward
-    /// model at the truth is always scored.
+    /// Only these experiments (comma separated: albedo, ndf, refine, lighting, init); the
+    /// forward model at the truth is always scored.
     #[arg(long, value_delimiter = ',')]
     pub only: Vec<String>,
     /// A JSON file of `Params` overrides.
@@ -88,6 +88,16 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<()> {
 
 fn oracle_cmd(a: OracleArgs) -> anyhow::Result<()> {
     let t0 = std::time::Instant::now();
+    if let Some(bad) = a
+        .only
+        .iter()
+        .find(|e| !oracle::EXPERIMENTS.contains(&e.as_str()))
+    {
+        bail!(
+            "--only {bad}: no such experiment (choose from {})",
+            oracle::EXPERIMENTS.join(", ")
+        );
+    }
     let truth_dir = a.truth.clone().unwrap_or_else(|| a.capture.join("truth"));
     let (dir, file, truth) = read_result(&truth_dir)?;
     let cross_path = dir.join(&file.lighting_cube);
@@ -103,16 +113,6 @@ fn oracle_cmd(a: OracleArgs) -> anyhow::Result<()> {
             traces.points.layout,
             truth_dir.display(),
             truth.layout
-        );
-    }
-    if let Some(bad) = a
-        .only
-        .iter()
-        .find(|e| !oracle::EXPERIMENTS.contains(&e.as_str()))
-    {
-        bail!(
-            "--only {bad}: no such experiment (choose from {})",
-            oracle::EXPERIMENTS.join(", ")
         );
     }
     let bars = Bars::new();

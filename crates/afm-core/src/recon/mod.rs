@@ -41,7 +41,7 @@ pub use traces::TraceSet;
 
 /// The ratio of a Beckmann NDF's 95%-energy angle to its 50% angle (`sqrt(ln 20 / ln 2)`,
 /// from `tan^2 theta_e = -m^2 ln(1 - e)`).
-pub const BECKMANN_E95_PER_E50: f32 = 2.0782;
+pub const BECKMANN_E95_PER_E50: f32 = 2.0789;
 
 /// The angle that stands for an NDF's bandwidth in the coarse-to-fine halt: its
 /// `energy` angle, or with `from_core` the smaller of that and the Beckmann-equivalent 95%
