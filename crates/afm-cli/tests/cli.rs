@@ -942,5 +942,8 @@ fn oracle_refuses_an_unknown_experiment_before_reading_anything() {
         "ndf,refin",
     ]);
     assert!(err.contains("--only refin"), "{err}");
-    assert!(err.contains("albedo, ndf, refine, lighting, init"), "{err}");
+    assert!(
+        err.contains("albedo, ndf, refine, lighting, alternate, init"),
+        "{err}"
+    );
 }

@@ -340,39 +340,36 @@ fn fill_holes(map: CubeMap, count: Vec<f32>) -> CubeMap {
 
 /// Eq. 17: subtracts the largest diffuse reflection of the lighting from itself,
 /// `E' = E - rho'/pi integral E(w) (w_i . w) dw` with `rho'` per channel chosen so that
-/// `min E' = 0`. Returns the corrected map and `rho'`.
-pub fn diffuse_correction(env: &CubeMap) -> (CubeMap, Vec3) {
+/// `min E' = 0` (`quantile = 0`, the paper's choice) or, more robustly, so that the given
+/// fraction of the texels ends at zero. A single dark texel (a hole the initial lighting
+/// filled poorly, a texel the non-negative solve clamped) pins the paper's minimum at
+/// zero and with it the whole correction. Returns the corrected map and `rho'`.
+pub fn diffuse_correction(env: &CubeMap, quantile: f32) -> (CubeMap, Vec3) {
     let src_n = env.n.min(16);
     let src = env.resampled(src_n);
     let irr = irradiance_map(&src, &CubeGeometry::new(src_n), env.n.min(32));
     let geo = CubeGeometry::new(env.n);
-    let mut rho = Vec3::splat(f32::INFINITY);
+    let mut ratios: [Vec<f32>; 3] = Default::default();
     for (k, d) in geo.direction.iter().enumerate() {
         let e = env.data[k];
         let i = irr.lookup(*d) / PI;
         for c in 0..3 {
-            if i[c] > 0.0 {
-                rho[c] = rho[c].min(e[c] / i[c]);
+            if i[c] > 0.0 && e[c].is_finite() {
+                ratios[c].push(e[c] / i[c]);
             }
         }
     }
-    let rho = Vec3::new(
-        if rho.x.is_finite() {
-            rho.x.max(0.0)
-        } else {
-            0.0
-        },
-        if rho.y.is_finite() {
-            rho.y.max(0.0)
-        } else {
-            0.0
-        },
-        if rho.z.is_finite() {
-            rho.z.max(0.0)
-        } else {
-            0.0
-        },
-    );
+    let pick = |mut v: Vec<f32>| -> f32 {
+        if v.is_empty() {
+            return 0.0;
+        }
+        v.sort_by(|a, b| a.total_cmp(b));
+        let k =
+            ((quantile.clamp(0.0, 1.0) * (v.len() - 1) as f32).round() as usize).min(v.len() - 1);
+        v[k].max(0.0)
+    };
+    let [r, g, b] = ratios;
+    let rho = Vec3::new(pick(r), pick(g), pick(b));
     let out = CubeMap {
         n: env.n,
         data: geo
@@ -453,7 +450,7 @@ mod tests {
         // A lighting that is a Lambertian reflection's worth brighter everywhere: after
         // the correction its minimum is zero and bright features survive.
         let base = crate::envmap::Procedural::Studio.to_cubemap(16);
-        let (out, rho) = diffuse_correction(&base);
+        let (out, rho) = diffuse_correction(&base, 0.0);
         let min = out
             .data
             .iter()
@@ -468,5 +465,42 @@ mod tests {
             .fold(0.0, f32::max);
         let max_out = out.data.iter().map(|v| v.max_element()).fold(0.0, f32::max);
         assert!(max_out > 0.8 * max_in);
+    }
+
+    #[test]
+    fn diffuse_correction_by_quantile_ignores_a_few_dark_texels() {
+        // A procedural map plus a uniform floor of 0.5, with 1% of its texels zeroed: the
+        // paper's minimum finds rho' = 0 and removes nothing; the 5% quantile removes
+        // most of the floor.
+        let n = 16;
+        let studio = crate::envmap::Procedural::Studio.to_cubemap(n);
+        let mean = studio
+            .data
+            .iter()
+            .map(|v| v.element_sum() / 3.0)
+            .sum::<f32>()
+            / studio.len() as f32;
+        let mut env = studio.map(|v| v + Vec3::splat(0.5 * mean));
+        let dark = env.len() / 100;
+        let len = env.len();
+        for k in 0..dark {
+            env.data[k * 97 % len] = Vec3::ZERO;
+        }
+        let (_, rho_min) = diffuse_correction(&env, 0.0);
+        assert_eq!(rho_min, Vec3::ZERO);
+        let (out, rho) = diffuse_correction(&env, 0.05);
+        assert!(rho.min_element() > 0.0, "{rho}");
+        let floor = |m: &CubeMap| -> f32 {
+            let mut v: Vec<f32> = m.data.iter().map(|c| c.element_sum() / 3.0).collect();
+            v.sort_by(|a, b| a.total_cmp(b));
+            v[v.len() / 5]
+        };
+        // The 20th-percentile level drops by more than half the added floor.
+        assert!(
+            floor(&out) < floor(&env) - 0.25 * mean,
+            "{} vs {}",
+            floor(&out),
+            floor(&env)
+        );
     }
 }

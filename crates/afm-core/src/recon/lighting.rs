@@ -11,6 +11,11 @@
 //! `sum_{i in col m} w_i (-2 psi k_im r_i + psi^2 k_im^2)`, and an accepted change updates
 //! the residuals of exactly those rows.
 //!
+//! Before the walk, each level runs a presolve (not in the paper): by default iteratively
+//! reweighted least squares with conjugate gradients ([`Presolve::IrlsCg`]) on the whole
+//! observation, diffuse included ([`WalkParams::presolve_diffuse`]); the walk then holds
+//! the diffuse part at the presolved lighting, as the paper does at the previous scale's.
+//!
 //! Scales (the paper gives none; chosen so the paper's constants keep their meaning): the
 //! data term is divided by `sum w I^2`, the prior is the mean over texels of
 //! `sum_{4 neighbours} |E_m - E_j|^0.8 / 2` divided by `mean(E)^0.8`, the min term is
@@ -46,13 +51,44 @@ pub struct WalkParams {
     /// the reconstruction; where `N * K * mean column length` exceeds this, `N` is
     /// reduced (reported in the statistics).
     pub max_work_per_level: f64,
-    /// Projected-gradient iterations that precede the random walk at every level (not
-    /// in the paper; 0 turns them off). Algorithm 1 moves one texel by one quantum per
-    /// accepted step, so on fine levels its budget runs out long before the lighting
-    /// settles; a few dozen projected Barzilai-Borwein steps on the same objective (the
-    /// `|d|^0.8` prior smoothed at 1% of the mean) bring it close first, and the walk,
-    /// which only accepts decreases of the exact objective, refines from there.
+    /// Iterations of the presolve that precedes the random walk at every level (not in
+    /// the paper; 0 turns it off): gradient steps for [`Presolve::Bb`], conjugate-gradient
+    /// steps per round for [`Presolve::IrlsCg`]. Algorithm 1 moves one texel by one
+    /// quantum per accepted step, so on fine levels its budget runs out long before the
+    /// lighting settles; the presolve on the same objective (the `|d|^0.8` prior smoothed
+    /// at 1% of the mean) brings it close first, and the walk, which only accepts
+    /// decreases of the exact objective, refines from there.
     pub presolve_iterations: usize,
+    /// How the presolve descends (see [`Presolve`]).
+    pub presolve_method: Presolve,
+    /// Reweighting rounds of the [`Presolve::IrlsCg`] presolve.
+    pub presolve_rounds: usize,
+    /// The [`Presolve::IrlsCg`] presolve fits the whole observation, diffuse included
+    /// (`rho_d / pi * sum_t cos(n, w_t) sum_{f in t} E_f dw_f` over the texels `t` of a
+    /// cube map of [`Self::presolve_diffuse_n`] texels per edge, plus the specular kernel),
+    /// instead of the specular kernel against the observation less a diffuse part held at
+    /// the previous scale's lighting. Where the specular signal is a small share of the
+    /// radiance, a lighting fitted to the specular share alone can change the irradiance
+    /// by more than the whole specular signal; the joint fit cannot. The data term stays
+    /// normalised by the specular signal, so lambda keeps its weight.
+    pub presolve_diffuse: bool,
+    /// Texels per edge of the cube map on which the joint presolve integrates irradiance
+    /// (the cosine is taken at its texel centres; at most the level's own).
+    pub presolve_diffuse_n: usize,
+}
+
+/// The descent method of the presolve that precedes Algorithm 1.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Presolve {
+    /// Projected Barzilai-Borwein gradient steps on the smoothed objective.
+    Bb,
+    /// Iteratively reweighted least squares: the smoothed `|d|^0.8` prior is majorised by
+    /// a quadratic at the current lighting (the tangent in `d^2`), and that quadratic
+    /// problem is solved by Jacobi-preconditioned conjugate gradients on the texels not
+    /// held at zero, then projected onto `E >= 0` with a backtracking check of the true
+    /// smoothed objective, so every round lowers it.
+    IrlsCg,
 }
 
 impl Default for WalkParams {
@@ -67,7 +103,11 @@ impl Default for WalkParams {
             exponent: 0.8,
             lambda_reg: 0.01,
             max_work_per_level: 2e7,
-            presolve_iterations: 40,
+            presolve_iterations: 20,
+            presolve_method: Presolve::IrlsCg,
+            presolve_rounds: 3,
+            presolve_diffuse: true,
+            presolve_diffuse_n: 8,
         }
     }
 }
@@ -84,6 +124,9 @@ pub struct LightingObservation {
     pub view_world: Vec3,
     /// Observed radiance with the diffuse part removed.
     pub specular_observed: Vec3,
+    /// Observed radiance (the diffuse part kept), for the joint presolve
+    /// ([`WalkParams::presolve_diffuse`]).
+    pub observed: Vec3,
     /// `w(x) = w_c w_d w_s` of the point.
     pub weight: f32,
     /// Index of the point's BRDF.
@@ -103,6 +146,124 @@ pub struct LightingProblem {
     col_row: Vec<u32>,
     col_value: Vec<f32>,
     neighbours: Vec<[u32; 4]>,
+    diffuse: Option<DiffuseOperator>,
+}
+
+/// The diffuse part of every row, `rho_d / pi * sum_t cos(n, w_t) sum_{f in t} E_f dw_f`,
+/// with the cosine taken at the centres `t` of a coarse cube map.
+struct DiffuseOperator {
+    coarse_len: usize,
+    /// Coarse texel of every texel of the level.
+    coarse_of: Vec<u32>,
+    solid_angle_sr: Vec<f32>,
+    /// `max(0, n_i . w_t) / pi`, row-major (rows x coarse texels).
+    cos_over_pi: Vec<f32>,
+    rho_d: Vec<Vec3>,
+}
+
+impl DiffuseOperator {
+    fn new(
+        geo: &CubeGeometry,
+        obs: &[LightingObservation],
+        materials: &[Microfacet],
+        diffuse_n: usize,
+    ) -> Self {
+        let dn = geo.n.min(diffuse_n.max(1));
+        let coarse = CubeMap::new(dn);
+        let cgeo = CubeGeometry::new(dn);
+        let coarse_of = geo
+            .direction
+            .iter()
+            .map(|d| coarse.texel_of(*d) as u32)
+            .collect();
+        let cl = cgeo.len();
+        let mut cos_over_pi = vec![0.0f32; obs.len() * cl];
+        cos_over_pi
+            .par_chunks_mut(cl)
+            .zip(obs.par_iter())
+            .for_each(|(row, o)| {
+                for (t, v) in row.iter_mut().enumerate() {
+                    *v = o.normal_world.dot(cgeo.direction[t]).max(0.0)
+                        * std::f32::consts::FRAC_1_PI;
+                }
+            });
+        DiffuseOperator {
+            coarse_len: cl,
+            coarse_of,
+            solid_angle_sr: geo.solid_angle_sr.clone(),
+            cos_over_pi,
+            rho_d: obs
+                .iter()
+                .map(|o| materials[o.material as usize].rho_d)
+                .collect(),
+        }
+    }
+
+    /// Channel `c` of the diffuse radiance of every row under `e`.
+    fn apply(&self, c: usize, e: &[f32]) -> Vec<f32> {
+        let mut coarse = vec![0.0f32; self.coarse_len];
+        for (f, v) in e.iter().enumerate() {
+            coarse[self.coarse_of[f] as usize] += v * self.solid_angle_sr[f];
+        }
+        self.cos_over_pi
+            .par_chunks(self.coarse_len)
+            .zip(self.rho_d.par_iter())
+            .map(|(row, rd)| rd[c] * row.iter().zip(&coarse).map(|(a, b)| a * b).sum::<f32>())
+            .collect()
+    }
+
+    /// The transpose of [`Self::apply`] applied to `x` (one value per row).
+    fn transpose(&self, c: usize, x: &[f32]) -> Vec<f32> {
+        let coarse = self
+            .cos_over_pi
+            .par_chunks(self.coarse_len)
+            .zip(self.rho_d.par_iter().zip(x.par_iter()))
+            .fold(
+                || vec![0.0f64; self.coarse_len],
+                |mut acc, (row, (rd, xi))| {
+                    let s = (rd[c] * xi) as f64;
+                    if s != 0.0 {
+                        for (a, v) in acc.iter_mut().zip(row) {
+                            *a += s * *v as f64;
+                        }
+                    }
+                    acc
+                },
+            )
+            .reduce(
+                || vec![0.0f64; self.coarse_len],
+                |mut a, b| {
+                    for (x, y) in a.iter_mut().zip(b) {
+                        *x += y;
+                    }
+                    a
+                },
+            );
+        self.coarse_of
+            .iter()
+            .zip(&self.solid_angle_sr)
+            .map(|(t, w)| (coarse[*t as usize] * *w as f64) as f32)
+            .collect()
+    }
+
+    /// `sum_i w_i (rho_d,i cos_i dw_f)^2` for every texel `f` (the diagonal of the diffuse
+    /// part of the normal equations).
+    fn diag(&self, c: usize, w: &[f32]) -> Vec<f64> {
+        let mut coarse = vec![0.0f64; self.coarse_len];
+        for (i, row) in self.cos_over_pi.chunks(self.coarse_len).enumerate() {
+            let s = (w[i] * self.rho_d[i][c] * self.rho_d[i][c]) as f64;
+            if s != 0.0 {
+                for (a, v) in coarse.iter_mut().zip(row) {
+                    *a += s * (*v as f64) * (*v as f64);
+                }
+            }
+        }
+        self.coarse_of
+            .iter()
+            .zip(&self.solid_angle_sr)
+            .map(|(t, dw)| coarse[*t as usize] * (*dw as f64) * (*dw as f64))
+            .collect()
+    }
 }
 
 /// Statistics of one level's solve.
@@ -291,7 +452,18 @@ impl LightingProblem {
             col_row,
             col_value,
             neighbours,
+            diffuse: None,
         }
+    }
+
+    /// Adds the diffuse operator that [`WalkParams::presolve_diffuse`] needs (`materials`
+    /// as given to [`Self::new`]), on a cube map of `diffuse_n` texels per edge (at most
+    /// this level's).
+    pub fn with_diffuse(mut self, materials: &[Microfacet], diffuse_n: usize) -> Self {
+        self.diffuse = Some(DiffuseOperator::new(
+            &self.geo, &self.obs, materials, diffuse_n,
+        ));
+        self
     }
 
     /// Number of kernel entries.
@@ -348,7 +520,10 @@ impl LightingProblem {
                     .zip(&pred)
                     .map(|(o, p)| o.specular_observed[c] - p[c])
                     .collect();
-                let (e0, res0) = self.presolve_channel(c, e0, res0, params);
+                let (e0, res0) = match params.presolve_method {
+                    Presolve::Bb => self.presolve_channel(c, e0, res0, params),
+                    Presolve::IrlsCg => self.presolve_channel_irls(c, e0, res0, params),
+                };
                 self.walk_channel(
                     c,
                     e0,
@@ -404,13 +579,19 @@ impl LightingProblem {
 
     /// `sum_i w_i rho_i k_im x_i` for every texel `m` (the operator's transpose).
     fn transpose_apply(&self, rho: &[f32], w: &[f32], x: &[f32]) -> Vec<f32> {
+        let wx: Vec<f32> = w.iter().zip(x).map(|(a, b)| a * b).collect();
+        self.transpose_apply_unweighted(rho, &wx)
+    }
+
+    /// `sum_i rho_i k_im x_i` for every texel `m`.
+    fn transpose_apply_unweighted(&self, rho: &[f32], x: &[f32]) -> Vec<f32> {
         (0..self.geo.len())
             .into_par_iter()
             .map(|m| {
                 let mut acc = 0.0f32;
                 for j in self.col_start[m] as usize..self.col_start[m + 1] as usize {
                     let i = self.col_row[j] as usize;
-                    acc += w[i] * rho[i] * self.col_value[j] * x[i];
+                    acc += rho[i] * self.col_value[j] * x[i];
                 }
                 acc
             })
@@ -514,6 +695,202 @@ impl LightingProblem {
                     break;
                 }
                 step *= 0.3;
+            }
+            if !accepted {
+                break;
+            }
+        }
+        (e, res)
+    }
+
+    /// [`Presolve::IrlsCg`] on one channel; returns the lighting and its residuals.
+    fn presolve_channel_irls(
+        &self,
+        c: usize,
+        mut e: Vec<f32>,
+        mut res: Vec<f32>,
+        p: &WalkParams,
+    ) -> (Vec<f32>, Vec<f32>) {
+        if p.presolve_iterations == 0 || p.presolve_rounds == 0 || self.obs.is_empty() {
+            return (e, res);
+        }
+        let k_texels = e.len();
+        let w: Vec<f32> = self.obs.iter().map(|o| o.weight).collect();
+        let rho: Vec<f32> = self.rho_s.iter().map(|r| r[c]).collect();
+        let diffuse = self.diffuse.as_ref().filter(|_| p.presolve_diffuse);
+        // Normalised by the specular signal either way, so that lambda keeps its weight.
+        let z: f64 = self
+            .obs
+            .iter()
+            .zip(&w)
+            .map(|(o, wi)| (wi * o.specular_observed[c] * o.specular_observed[c]) as f64)
+            .sum::<f64>()
+            .max(1e-30);
+        let y: Vec<f32> = match diffuse {
+            Some(_) => self.obs.iter().map(|o| o.observed[c]).collect(),
+            None => self.obs.iter().map(|o| o.specular_observed[c]).collect(),
+        };
+        // The forward operator and its transpose (diffuse included where asked).
+        let forward = |e: &[f32]| -> Vec<f32> {
+            let mut out = self.apply(&rho, e);
+            if let Some(d) = diffuse {
+                for (a, b) in out.iter_mut().zip(d.apply(c, e)) {
+                    *a += b;
+                }
+            }
+            out
+        };
+        let adjoint = |x: &[f32]| -> Vec<f32> {
+            let mut out = self.transpose_apply_unweighted(&rho, x);
+            if let Some(d) = diffuse {
+                for (a, b) in out.iter_mut().zip(d.transpose(c, x)) {
+                    *a += b;
+                }
+            }
+            out
+        };
+        if diffuse.is_some() {
+            let pred = forward(&e);
+            res = y.iter().zip(&pred).map(|(a, b)| a - b).collect();
+        }
+        let mean_e = (e.iter().map(|v| *v as f64).sum::<f64>() / k_texels as f64).max(1e-12);
+        let prior_scale = p.lambda as f64 / (k_texels as f64 * mean_e.powf(p.exponent as f64));
+        let eps2 = (0.01 * mean_e).powi(2);
+        let half_p = 0.5 * p.exponent as f64;
+        let f_of = |e: &[f32], res: &[f32]| -> f64 {
+            let (data, prior) = self.data_and_prior(e, res, &w, z, p.exponent, eps2);
+            data + prior * prior_scale
+        };
+        let diffuse_diag = diffuse.map(|d| d.diag(c, &w));
+        // Data part of the Hessian's diagonal: 2 / z sum_i w_i (rho_i k_im)^2.
+        let data_diag: Vec<f64> = (0..k_texels)
+            .into_par_iter()
+            .map(|m| {
+                let mut acc = 0.0f64;
+                for j in self.col_start[m] as usize..self.col_start[m + 1] as usize {
+                    let i = self.col_row[j] as usize;
+                    let k = (rho[i] * self.col_value[j]) as f64;
+                    acc += w[i] as f64 * k * k;
+                }
+                let dd = diffuse_diag.as_ref().map_or(0.0, |d| d[m]);
+                2.0 * (acc + dd) / z
+            })
+            .collect();
+        let mut f = f_of(&e, &res);
+        for _ in 0..p.presolve_rounds {
+            // The quadratic majoriser: c_mj d^2 per directed neighbour pair, with
+            // c_mj = 0.5 * (p / 2) (d0^2 + eps2)^(p / 2 - 1), times the prior scale.
+            let cw: Vec<[f64; 4]> = (0..k_texels)
+                .map(|m| {
+                    let mut out = [0.0f64; 4];
+                    for (slot, &j) in self.neighbours[m].iter().enumerate() {
+                        let d = (e[m] - e[j as usize]) as f64;
+                        out[slot] = prior_scale * 0.5 * half_p * (d * d + eps2).powf(half_p - 1.0);
+                    }
+                    out
+                })
+                .collect();
+            // Gradient and Hessian-vector product of the quadratic (prior part).
+            let prior_apply = |v: &[f32]| -> Vec<f64> {
+                let mut out = vec![0.0f64; k_texels];
+                for m in 0..k_texels {
+                    for (slot, &j) in self.neighbours[m].iter().enumerate() {
+                        let d = 2.0 * cw[m][slot] * (v[m] - v[j as usize]) as f64;
+                        out[m] += d;
+                        out[j as usize] -= d;
+                    }
+                }
+                out
+            };
+            let mut prior_diag = vec![0.0f64; k_texels];
+            for m in 0..k_texels {
+                for (slot, &j) in self.neighbours[m].iter().enumerate() {
+                    if j as usize != m {
+                        prior_diag[m] += 2.0 * cw[m][slot];
+                        prior_diag[j as usize] += 2.0 * cw[m][slot];
+                    }
+                }
+            }
+            let wres: Vec<f32> = res.iter().zip(&w).map(|(a, b)| a * b).collect();
+            let g_data = adjoint(&wres);
+            let g_prior = prior_apply(&e);
+            let grad: Vec<f64> = (0..k_texels)
+                .map(|m| -2.0 * g_data[m] as f64 / z + g_prior[m])
+                .collect();
+            // Texels at zero that the gradient pushes below zero stay there this round.
+            let free: Vec<bool> = (0..k_texels).map(|m| e[m] > 0.0 || grad[m] < 0.0).collect();
+            let precond: Vec<f64> = (0..k_texels)
+                .map(|m| 1.0 / (data_diag[m] + prior_diag[m]).max(1e-30))
+                .collect();
+            let hess = |v: &[f32]| -> Vec<f64> {
+                let kv = forward(v);
+                let wkv: Vec<f32> = kv.iter().zip(&w).map(|(a, b)| a * b).collect();
+                let at = adjoint(&wkv);
+                let pv = prior_apply(v);
+                (0..k_texels)
+                    .map(|m| {
+                        if free[m] {
+                            2.0 * at[m] as f64 / z + pv[m]
+                        } else {
+                            0.0
+                        }
+                    })
+                    .collect()
+            };
+            // PCG on H s = -grad over the free texels, from s = 0.
+            let mut r: Vec<f64> = (0..k_texels)
+                .map(|m| if free[m] { -grad[m] } else { 0.0 })
+                .collect();
+            let mut zv: Vec<f64> = r.iter().zip(&precond).map(|(a, b)| a * b).collect();
+            let mut dir = zv.clone();
+            let mut rz: f64 = r.iter().zip(&zv).map(|(a, b)| a * b).sum();
+            let rz0 = rz;
+            let mut s = vec![0.0f64; k_texels];
+            for _ in 0..p.presolve_iterations {
+                if rz <= 1e-12 * rz0 || rz <= 0.0 {
+                    break;
+                }
+                let dir32: Vec<f32> = dir.iter().map(|v| *v as f32).collect();
+                let hd = hess(&dir32);
+                let dhd: f64 = dir.iter().zip(&hd).map(|(a, b)| a * b).sum();
+                if dhd <= 0.0 {
+                    break;
+                }
+                let alpha = rz / dhd;
+                for m in 0..k_texels {
+                    s[m] += alpha * dir[m];
+                    r[m] -= alpha * hd[m];
+                }
+                for m in 0..k_texels {
+                    zv[m] = r[m] * precond[m];
+                }
+                let rz_new: f64 = r.iter().zip(&zv).map(|(a, b)| a * b).sum();
+                let beta = rz_new / rz;
+                rz = rz_new;
+                for m in 0..k_texels {
+                    dir[m] = zv[m] + beta * dir[m];
+                }
+            }
+            // Projected backtracking along s on the smoothed objective.
+            let mut t = 1.0f64;
+            let mut accepted = false;
+            for _ in 0..12 {
+                let e_new: Vec<f32> = e
+                    .iter()
+                    .zip(&s)
+                    .map(|(v, sv)| (*v as f64 + t * sv).max(0.0) as f32)
+                    .collect();
+                let pred = forward(&e_new);
+                let res_new: Vec<f32> = y.iter().zip(&pred).map(|(a, b)| a - b).collect();
+                let f_new = f_of(&e_new, &res_new);
+                if f_new < f {
+                    e = e_new;
+                    res = res_new;
+                    f = f_new;
+                    accepted = true;
+                    break;
+                }
+                t *= 0.5;
             }
             if !accepted {
                 break;
@@ -662,37 +1039,10 @@ mod tests {
         // Observations of a glossy sphere under a studio map; the walk starts from a
         // flat grey map and must lower eq. 16 and move towards the truth.
         let n = 16;
-        let truth = Procedural::Studio.to_cubemap(n);
-        let lighting = Lighting::new(truth.clone());
-        let mats = vec![Microfacet::new(
-            Vec3::ZERO,
-            Vec3::splat(20.0),
-            TabulatedNdf::ggx(0.15),
-        )];
-        let mut rng = Rng::new(3);
-        let obs: Vec<LightingObservation> = (0..1500)
-            .map(|_| {
-                let nrm = Vec3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
-                let wo =
-                    (nrm + Vec3::new(rng.normal(), rng.normal(), rng.normal()) * 0.4).normalize();
-                let wo = if wo.dot(nrm) < 0.2 { nrm } else { wo };
-                LightingObservation {
-                    normal_world: nrm,
-                    view_world: wo,
-                    specular_observed: Prefiltered::eval_one(&lighting, &mats[0], nrm, wo),
-                    weight: 1.0,
-                    material: 0,
-                }
-            })
-            .collect();
+        let (truth, lighting, mats) = glossy_under_studio(n, 0.15);
+        let obs = observations(&lighting, &mats[0], 1500, 3);
         let problem = LightingProblem::new(n, obs, &mats);
-        let mean = truth
-            .data
-            .iter()
-            .map(|v| v.element_sum() / 3.0)
-            .sum::<f32>()
-            / truth.len() as f32;
-        let init = CubeMap::constant(n, Vec3::splat(mean));
+        let init = flat_like(&truth);
         // Algorithm 1 alone (no projected-gradient start).
         let params = WalkParams {
             iterations: 30,
@@ -713,9 +1063,11 @@ mod tests {
         };
         assert!(err(&out) < err(&init), "{} vs {}", err(&out), err(&init));
         assert!(out.data.iter().all(|v| v.min_element() >= 0.0));
-        // The projected-gradient start, on the same walk budget, ends lower still.
+        // The projected-gradient start (40 steps), on the same walk budget, ends lower still.
         let with_presolve = WalkParams {
             iterations: 30,
+            presolve_method: Presolve::Bb,
+            presolve_iterations: 40,
             ..Default::default()
         };
         let (out2, stats2) = problem.solve(&init, &with_presolve, 0.1, 7);
@@ -726,5 +1078,203 @@ mod tests {
             stats.objective_after
         );
         assert!(out2.data.iter().all(|v| v.min_element() >= 0.0));
+    }
+
+    /// The studio map at `n`, its lighting, and one glossy GGX material without diffuse.
+    fn glossy_under_studio(n: usize, roughness: f32) -> (CubeMap, Lighting, Vec<Microfacet>) {
+        let truth = Procedural::Studio.to_cubemap(n);
+        let lighting = Lighting::new(truth.clone());
+        let mats = vec![Microfacet::new(
+            Vec3::ZERO,
+            Vec3::splat(20.0),
+            TabulatedNdf::ggx(roughness),
+        )];
+        (truth, lighting, mats)
+    }
+
+    /// A constant map with the mean grey of `m`.
+    fn flat_like(m: &CubeMap) -> CubeMap {
+        let mean = m.data.iter().map(|v| v.element_sum() / 3.0).sum::<f32>() / m.len() as f32;
+        CubeMap::constant(m.n, Vec3::splat(mean))
+    }
+
+    /// Observations of one material at random normals and views under `env`.
+    fn observations(
+        env: &Lighting,
+        mat: &Microfacet,
+        count: usize,
+        seed: u64,
+    ) -> Vec<LightingObservation> {
+        let mut rng = Rng::new(seed);
+        (0..count)
+            .map(|_| {
+                let nrm = Vec3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
+                let wo =
+                    (nrm + Vec3::new(rng.normal(), rng.normal(), rng.normal()) * 0.4).normalize();
+                let wo = if wo.dot(nrm) < 0.2 { nrm } else { wo };
+                let full = Prefiltered::eval_one(env, mat, nrm, wo);
+                let diffuse = mat.rho_d * env.irradiance(nrm) * std::f32::consts::FRAC_1_PI;
+                LightingObservation {
+                    normal_world: nrm,
+                    view_world: wo,
+                    specular_observed: (full - diffuse).max(Vec3::ZERO),
+                    observed: full,
+                    weight: 1.0,
+                    material: 0,
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn diffuse_operator_integrates_a_constant_environment_and_is_its_own_adjoint() {
+        // A Lambertian surface under a constant environment L reflects rho_d L exactly.
+        let n = 32;
+        let mats = vec![Microfacet::new(
+            Vec3::new(0.5, 0.25, 0.8),
+            Vec3::ZERO,
+            TabulatedNdf::ggx(0.2),
+        )];
+        let env = Lighting::new(CubeMap::constant(n, Vec3::splat(2.0)));
+        let obs = observations(&env, &mats[0], 300, 5);
+        let problem = LightingProblem::new(n, obs.clone(), &mats).with_diffuse(&mats, 8);
+        let d = problem.diffuse.as_ref().unwrap();
+        let e = vec![2.0f32; problem.geo.len()];
+        for c in 0..3 {
+            let pred = d.apply(c, &e);
+            for (p, o) in pred.iter().zip(&obs) {
+                let want = 2.0 * mats[0].rho_d[c];
+                assert!(
+                    (p - want).abs() < 0.01 * want,
+                    "{p} vs {want} at {:?}",
+                    o.normal_world
+                );
+            }
+        }
+        // <D e, x> = <e, D^T x> for arbitrary vectors.
+        let mut rng = Rng::new(9);
+        let e: Vec<f32> = (0..problem.geo.len()).map(|_| rng.uniform()).collect();
+        let x: Vec<f32> = (0..obs.len()).map(|_| rng.normal()).collect();
+        let de = d.apply(1, &e);
+        let dtx = d.transpose(1, &x);
+        let lhs: f64 = de.iter().zip(&x).map(|(a, b)| (a * b) as f64).sum();
+        let rhs: f64 = e.iter().zip(&dtx).map(|(a, b)| (a * b) as f64).sum();
+        assert!(
+            (lhs - rhs).abs() < 1e-4 * lhs.abs().max(1.0),
+            "{lhs} vs {rhs}"
+        );
+    }
+
+    #[test]
+    fn irls_cg_presolve_fits_exact_data_better_than_gradient_steps() {
+        // Exact data from a known lighting at the problem's own level, a flat start and a
+        // weak prior: both presolves must descend, the conjugate-gradient one further on
+        // as many operator applications, and closer to the known lighting.
+        let n = 16;
+        let (truth, lighting, mats) = glossy_under_studio(n, 0.1);
+        let mut obs = observations(&lighting, &mats[0], 2000, 11);
+        let problem0 = LightingProblem::new(n, obs.clone(), &mats);
+        for (o, p) in obs.iter_mut().zip(problem0.predict(&truth)) {
+            o.specular_observed = p;
+            o.observed = p;
+        }
+        let problem = LightingProblem::new(n, obs, &mats);
+        let init = flat_like(&truth);
+        let run = |method: Presolve, iterations: usize, rounds: usize| {
+            let params = WalkParams {
+                iterations: 1,
+                lambda: 1e-4,
+                presolve_method: method,
+                presolve_iterations: iterations,
+                presolve_rounds: rounds,
+                max_work_per_level: 1.0,
+                ..Default::default()
+            };
+            problem.solve(&init, &params, 0.05, 1)
+        };
+        let err = |m: &CubeMap| -> f64 {
+            let num: f64 = m
+                .data
+                .iter()
+                .zip(&truth.data)
+                .map(|(a, b)| (*a - *b).length_squared() as f64)
+                .sum();
+            let den: f64 = truth.data.iter().map(|b| b.length_squared() as f64).sum();
+            (num / den).sqrt()
+        };
+        let (flat, s0) = run(Presolve::Bb, 0, 0);
+        // 100 gradient steps (each one forward and one transpose product at least) against
+        // 4 rounds of 25 conjugate-gradient steps (one of each per step).
+        let (bb, s_bb) = run(Presolve::Bb, 100, 0);
+        let (cg, s_cg) = run(Presolve::IrlsCg, 25, 4);
+        assert!(
+            s_bb.objective_after < s0.objective_after,
+            "{s_bb:?} vs {s0:?}"
+        );
+        assert!(
+            s_cg.objective_after < s_bb.objective_after,
+            "{s_cg:?} vs {s_bb:?}"
+        );
+        assert!(
+            err(&cg) < err(&bb) && err(&bb) < err(&flat),
+            "{} {} {}",
+            err(&cg),
+            err(&bb),
+            err(&flat)
+        );
+        assert!(cg.data.iter().all(|v| v.min_element() >= 0.0));
+    }
+
+    #[test]
+    fn joint_presolve_keeps_the_irradiance_of_a_mostly_diffuse_surface() {
+        // A surface whose specular part is a small share of its radiance, solved from a
+        // start whose low frequencies are wrong: fitted to the specular share alone, the
+        // lighting is free to leave the irradiance wrong; the joint fit must repair it.
+        let n = 16;
+        let truth = Procedural::Studio.to_cubemap(n);
+        let lighting = Lighting::new(truth.clone());
+        let mats = vec![Microfacet::new(
+            Vec3::splat(0.5),
+            Vec3::splat(2.0),
+            TabulatedNdf::ggx(0.1),
+        )];
+        let obs = observations(&lighting, &mats[0], 2000, 13);
+        let mut start = truth.clone();
+        let geo = CubeGeometry::new(n);
+        for (v, d) in start.data.iter_mut().zip(&geo.direction) {
+            *v *= 1.0 + 0.5 * d.y;
+        }
+        let irradiance_error = |m: &CubeMap| -> f64 {
+            let l = Lighting::new(m.clone());
+            let (mut num, mut den) = (0.0f64, 0.0f64);
+            for o in &obs {
+                let a = l.irradiance(o.normal_world);
+                let b = lighting.irradiance(o.normal_world);
+                num += (a - b).length_squared() as f64;
+                den += b.length_squared() as f64;
+            }
+            (num / den).sqrt()
+        };
+        let solve = |joint: bool| {
+            let problem = LightingProblem::new(n, obs.clone(), &mats);
+            let problem = if joint {
+                problem.with_diffuse(&mats, 8)
+            } else {
+                problem
+            };
+            let params = WalkParams {
+                iterations: 1,
+                presolve_method: Presolve::IrlsCg,
+                presolve_diffuse: joint,
+                presolve_iterations: 25,
+                presolve_rounds: 4,
+                max_work_per_level: 1.0,
+                ..Default::default()
+            };
+            problem.solve(&start, &params, 0.05, 1).0
+        };
+        let before = irradiance_error(&start);
+        let joint = irradiance_error(&solve(true));
+        assert!(joint < 0.25 * before, "joint {joint} vs start {before}");
     }
 }

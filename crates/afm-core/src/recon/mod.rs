@@ -119,6 +119,9 @@ pub struct Params {
     /// The refinement's lobes integrate the enhanced lighting `E_s` of §4.1 (the lighting
     /// with its edges restored by the shock filter) rather than the current estimate.
     pub refine_sharpened: bool,
+    /// Eq. 17's `rho'` leaves this fraction of the initial lighting's texels at zero (0:
+    /// the paper's minimum; see [`init::diffuse_correction`]).
+    pub diffuse_correction_quantile: f32,
     /// Observations per point the refinement uses at most (evenly thinned).
     pub refine_observations: usize,
     /// The albedo fit keeps a specular term only where it lowers the diffuse-only
@@ -168,6 +171,7 @@ impl Default for Params {
             ndf_pairs: 96,
             refine: true,
             refine_sharpened: true,
+            diffuse_correction_quantile: 0.0,
             refine_observations: 160,
             specular_min_gain: 0.0,
             low_frequency_lighting: false,
@@ -506,7 +510,8 @@ impl<'a> Solver<'a> {
         let t1 = Instant::now();
         let (env, levels) = self.solve_lighting(&ck, &e0, None, 0)?;
         // Eq. 17: the diffuse reflection baked into the lighting (rho_d = 0 so far).
-        let (env, _rho) = init::diffuse_correction(&env);
+        let (env, rho_correction) =
+            init::diffuse_correction(&env, self.params.diffuse_correction_quantile);
         self.set_lighting(&mut ck, env);
         ck.seconds.lighting += t1.elapsed().as_secs_f64();
         let objective = self.objective(&ck);
@@ -517,8 +522,10 @@ impl<'a> Solver<'a> {
             seconds_lighting: t1.elapsed().as_secs_f64(),
             ..Default::default()
         });
-        self.progress
-            .message(&format!("initialisation: objective {objective:.4}"));
+        self.progress.message(&format!(
+            "initialisation: objective {objective:.4} (eq. 17 diffuse correction rho' = {:.3}, {:.3}, {:.3})",
+            rho_correction.x, rho_correction.y, rho_correction.z
+        ));
         Ok(ck)
     }
 
@@ -644,6 +651,7 @@ impl<'a> Solver<'a> {
                     normal_world: n,
                     view_world: v,
                     specular_observed: (tr.radiance[i] - diffuse).max(Vec3::ZERO),
+                    observed: tr.radiance[i],
                     weight: weights[p] / wmax,
                     material: m as u32,
                 });
@@ -668,7 +676,12 @@ impl<'a> Solver<'a> {
                 .max(std::f32::consts::FRAC_PI_2 / n as f32);
         loop {
             self.progress.stage(&format!("lighting {n}x{n}"), 1);
-            let problem = lighting::LightingProblem::new(n, obs.clone(), &materials);
+            let mut problem = lighting::LightingProblem::new(n, obs.clone(), &materials);
+            if self.params.walk.presolve_diffuse
+                && self.params.walk.presolve_method == lighting::Presolve::IrlsCg
+            {
+                problem = problem.with_diffuse(&materials, self.params.walk.presolve_diffuse_n);
+            }
             let seed = self.params.seed ^ ((iteration as u64) << 32) ^ n as u64;
             let tl = Instant::now();
             let (solved, st) = problem.solve(&env, &self.params.walk, sigma, seed);

@@ -164,7 +164,7 @@ pub fn push_material_errors(
 }
 
 /// The experiments [`run`] knows, in the order it runs them.
-pub const EXPERIMENTS: [&str; 5] = ["albedo", "ndf", "refine", "lighting", "init"];
+pub const EXPERIMENTS: [&str; 6] = ["albedo", "ndf", "refine", "lighting", "alternate", "init"];
 
 /// Runs the oracle experiments and returns the table.
 pub fn run(
@@ -278,8 +278,27 @@ pub fn run(
             lighting_error(truth_lighting, &coarse).unwrap_or(f64::NAN),
         );
     }
+    if on("alternate") {
+        // 5. The whole alternation started from the truth: a stable fixed point keeps it,
+        // an unstable one shows which unknown drifts first.
+        progress.message("oracle: alternation from the truth");
+        let mut ck = truth_ck.clone();
+        for it in 1..=solver.params.iterations.max(1) {
+            solver.iterate(&mut ck)?;
+            let e = format!("alternation from truth, iteration {it}");
+            push_material_errors(&mut rows, &e, truth, &solver.maps_of(&ck));
+            let env = Solver::lighting_map(&ck);
+            row(
+                &mut rows,
+                &e,
+                "lighting error",
+                lighting_error(truth_lighting, &env).unwrap_or(f64::NAN),
+            );
+            row(&mut rows, &e, "objective", solver.objective(&ck));
+        }
+    }
     if on("init") {
-        // 5. The initialisation alone.
+        // 6. The initialisation alone.
         progress.message("oracle: initialisation");
         let ck = solver.initialise()?;
         let e = "initialisation";
