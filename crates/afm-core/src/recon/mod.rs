@@ -120,7 +120,9 @@ pub struct Params {
     /// with its edges restored by the shock filter) rather than the current estimate.
     pub refine_sharpened: bool,
     /// Eq. 17's `rho'` leaves this fraction of the initial lighting's texels at zero (0:
-    /// the paper's minimum; see [`init::diffuse_correction`]).
+    /// the paper's minimum; see [`init::diffuse_correction`]). Our initial lighting has
+    /// over 10% of its texels at exactly zero, so the minimum removes nothing and broad
+    /// specular lobes carry the diffuse reflection from then on; 0.3 removes it.
     pub diffuse_correction_quantile: f32,
     /// Observations per point the refinement uses at most (evenly thinned).
     pub refine_observations: usize,
@@ -171,7 +173,7 @@ impl Default for Params {
             ndf_pairs: 96,
             refine: true,
             refine_sharpened: true,
-            diffuse_correction_quantile: 0.0,
+            diffuse_correction_quantile: 0.3,
             refine_observations: 160,
             specular_min_gain: 0.0,
             low_frequency_lighting: false,
