@@ -386,12 +386,21 @@ impl GpuBruteForce {
         }
         drop(tx);
         self.ctx.device.poll(wgpu::PollType::wait_indefinitely())?;
-        // After a full wait every callback has run; a missing one means the device was
-        // lost mid-way, which must not turn into a hang or a panic.
+        // After a full wait every mapping is done, but a callback may still be running on
+        // another thread that polls the same device (its poll can pick ours up), so wait
+        // for the stragglers a bounded time; one that never comes means the device was lost
+        // mid-way, which must not turn into a hang or a panic.
         let mut mapped = 0;
-        for (index, r) in rx.try_iter() {
-            r.map_err(|e| GpuError::Map(format!("chunk {index}: {e}")))?;
-            mapped += 1;
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+        while mapped < readbacks.len() {
+            let left = deadline.saturating_duration_since(std::time::Instant::now());
+            match rx.recv_timeout(left) {
+                Ok((index, r)) => {
+                    r.map_err(|e| GpuError::Map(format!("chunk {index}: {e}")))?;
+                    mapped += 1;
+                }
+                Err(_) => break,
+            }
         }
         if mapped != readbacks.len() {
             return Err(GpuError::Map(format!(
