@@ -19,6 +19,7 @@
 //!   their mirror directions, divided by the specular albedo and the Fresnel factor.
 //! * **Diffuse correction** (eq. 17) after the first lighting solve.
 
+use super::low_frequency::{sh9, SH_COUNT};
 use crate::brdf::{fresnel_dielectric, FRESNEL_IOR};
 use crate::cubemap::{luminance, CubeGeometry, CubeMap};
 use crate::integral::irradiance_map;
@@ -194,6 +195,198 @@ pub fn initial_ndf(runs: &TraceRuns, shock_tol: f32, edge_fraction: f32) -> Opti
     }
     ndf.normalize()?;
     Some(ndf)
+}
+
+/// What [`fit_diffuse`] found: per point a diffuse albedo, and the diffuse shading
+/// `S_c(n) = sum_k coeffs[c][k] Y_k(n)` (order-2 spherical harmonics of the world normal)
+/// they multiply. The pair is known up to one scale per channel: `S` has mean 1 over
+/// the sphere.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DiffuseFit {
+    pub rho_d: Vec<Vec3>,
+    pub coeffs: [[f32; SH_COUNT]; 3],
+}
+
+impl DiffuseFit {
+    /// The shading at world normal `n` (clamped at zero).
+    pub fn shading(&self, n: Vec3) -> Vec3 {
+        let y = sh9(n);
+        Vec3::from_array(std::array::from_fn(|c| {
+            self.coeffs[c]
+                .iter()
+                .zip(&y)
+                .map(|(a, b)| a * b)
+                .sum::<f32>()
+                .max(0.0)
+        }))
+    }
+
+    /// The diffuse radiance predicted for `point` at world normal `n`.
+    pub fn predict(&self, point: usize, n: Vec3) -> Vec3 {
+        self.rho_d[point] * self.shading(n)
+    }
+
+    /// The scale per channel that carries the shading onto the irradiance of `env`
+    /// (`rho_d = rho_fit / k` then reflects `rho_d Irr(env) / pi` ~ the fitted diffuse): the
+    /// least-squares match of `S` to the order-2 projection of `Irr(env) / pi`. `None`
+    /// where `env` has no such component.
+    pub fn scale_to(&self, env: &CubeMap) -> Option<Vec3> {
+        // Irradiance / pi of a lighting with SH coefficients L: (A_l / pi) L_lm, with
+        // A_0 / pi = 1, A_1 / pi = 2 / 3, A_2 / pi = 1 / 4 (Ramamoorthi and Hanrahan 2001).
+        const BAND: [f32; SH_COUNT] = [
+            1.0,
+            2.0 / 3.0,
+            2.0 / 3.0,
+            2.0 / 3.0,
+            0.25,
+            0.25,
+            0.25,
+            0.25,
+            0.25,
+        ];
+        let geo = CubeGeometry::new(env.n);
+        let mut proj = [[0.0f64; SH_COUNT]; 3];
+        for (k, d) in geo.direction.iter().enumerate() {
+            let y = sh9(*d);
+            let v = env.data[k] * geo.solid_angle_sr[k];
+            for c in 0..3 {
+                for j in 0..SH_COUNT {
+                    proj[c][j] += (v[c] * y[j]) as f64;
+                }
+            }
+        }
+        let mut k = [0.0f32; 3];
+        for c in 0..3 {
+            let (mut num, mut den) = (0.0f64, 0.0f64);
+            for j in 0..SH_COUNT {
+                let b = self.coeffs[c][j] as f64;
+                num += b * BAND[j] as f64 * proj[c][j];
+                den += b * b;
+            }
+            k[c] = if den > 0.0 { (num / den) as f32 } else { 0.0 };
+        }
+        if k.iter().any(|v| !(v.is_finite() && *v > 0.0)) {
+            return None;
+        }
+        Some(Vec3::from_array(k))
+    }
+}
+
+/// A Lambertian fit to every seen point's observations, before anything else is known
+/// (not in the paper, whose initialisation sets `rho_d = 0`): per point a diffuse albedo
+/// and one smooth shading of the world normal shared by all points, by alternating least
+/// squares. Specular highlights sit above the diffuse floor, so residuals above the
+/// prediction get Cauchy weights with twice the residuals' robust scale and those below
+/// it full weight: the fit follows each trace's lower envelope. `points[p]` holds the
+/// point's `(world normal, radiance)` pairs (empty for points not seen). Each channel is
+/// fitted on its own. `None` if no point has observations.
+pub fn fit_diffuse(points: &[Vec<(Vec3, Vec3)>], rounds: usize) -> Option<DiffuseFit> {
+    let total: usize = points.iter().map(Vec::len).sum();
+    if total == 0 {
+        return None;
+    }
+    let ys: Vec<Vec<[f32; SH_COUNT]>> = points
+        .iter()
+        .map(|obs| obs.iter().map(|(n, _)| sh9(*n)).collect())
+        .collect();
+    let mut rho = vec![Vec3::ZERO; points.len()];
+    let mut coeffs = [[0.0f32; SH_COUNT]; 3];
+    let y00 = sh9(Vec3::Z)[0];
+    for c in 0..3 {
+        // Start: constant shading, each point at its trace's 30% quantile.
+        let mut b = [0.0f64; SH_COUNT];
+        b[0] = 1.0 / y00 as f64;
+        let mut r: Vec<f64> = points
+            .iter()
+            .map(|obs| {
+                let mut v: Vec<f32> = obs.iter().map(|(_, i)| i[c]).collect();
+                if v.is_empty() {
+                    return 0.0;
+                }
+                let k = (0.3 * (v.len() - 1) as f32) as usize;
+                *v.select_nth_unstable_by(k, f32::total_cmp).1 as f64
+            })
+            .collect();
+        let shade = |b: &[f64; SH_COUNT], y: &[f32; SH_COUNT]| -> f64 {
+            b.iter()
+                .zip(y)
+                .map(|(a, v)| a * *v as f64)
+                .sum::<f64>()
+                .max(0.0)
+        };
+        for _ in 0..rounds {
+            // Robust scale of the residuals.
+            let mut abs: Vec<f64> = Vec::with_capacity(total);
+            for (p, obs) in points.iter().enumerate() {
+                for (o, y) in obs.iter().zip(&ys[p]) {
+                    abs.push((o.1[c] as f64 - r[p] * shade(&b, y)).abs());
+                }
+            }
+            let mid = abs.len() / 2;
+            let sigma = 2.0 * 1.4826 * *abs.select_nth_unstable_by(mid, f64::total_cmp).1;
+            let sigma = sigma.max(1e-12);
+            let weight = |res: f64| -> f64 {
+                if res <= 0.0 {
+                    1.0
+                } else {
+                    1.0 / (1.0 + (res / sigma).powi(2))
+                }
+            };
+            // The shading given the albedos.
+            let mut ata = vec![0.0f64; SH_COUNT * SH_COUNT];
+            let mut atb = vec![0.0f64; SH_COUNT];
+            for (p, obs) in points.iter().enumerate() {
+                for (o, y) in obs.iter().zip(&ys[p]) {
+                    let i = o.1[c] as f64;
+                    let w = weight(i - r[p] * shade(&b, y));
+                    for j in 0..SH_COUNT {
+                        let aj = r[p] * y[j] as f64;
+                        atb[j] += w * aj * i;
+                        for k in 0..SH_COUNT {
+                            ata[j * SH_COUNT + k] += w * aj * r[p] * y[k] as f64;
+                        }
+                    }
+                }
+            }
+            let tr: f64 = (0..SH_COUNT).map(|j| ata[j * SH_COUNT + j]).sum::<f64>();
+            for j in 0..SH_COUNT {
+                ata[j * SH_COUNT + j] += 1e-9 * tr.max(1e-30);
+            }
+            let Some(x) = super::low_frequency::solve_spd(&ata, &atb, SH_COUNT) else {
+                break;
+            };
+            if x[0].is_nan() || x[0] <= 0.0 {
+                break;
+            }
+            // Mean shading 1 over the sphere; the albedos carry the scale.
+            let s = x[0] * y00 as f64;
+            for j in 0..SH_COUNT {
+                b[j] = x[j] / s;
+            }
+            for v in &mut r {
+                *v *= s;
+            }
+            // The albedos given the shading.
+            for (p, obs) in points.iter().enumerate() {
+                let (mut num, mut den) = (0.0f64, 0.0f64);
+                for (o, y) in obs.iter().zip(&ys[p]) {
+                    let sh = shade(&b, y);
+                    let i = o.1[c] as f64;
+                    let w = weight(i - r[p] * sh);
+                    num += w * i * sh;
+                    den += w * sh * sh;
+                }
+                r[p] = if den > 0.0 { (num / den).max(0.0) } else { 0.0 };
+            }
+        }
+        for (p, v) in r.iter().enumerate() {
+            rho[p][c] = *v as f32;
+        }
+        for j in 0..SH_COUNT {
+            coeffs[c][j] = b[j] as f32;
+        }
+    }
+    Some(DiffuseFit { rho_d: rho, coeffs })
 }
 
 /// One sample for the intersection index: point, mirror direction, trace value above
@@ -391,6 +584,73 @@ pub fn lum(v: Vec3) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn lambertian_start_recovers_known_albedos_through_highlights() {
+        // Points with known albedos under a smooth lighting E(w) = a + b w_z (per channel),
+        // whose irradiance / pi is a + (2/3) b n_z exactly; every fifth observation carries
+        // a highlight on top. The fit, carried onto E's irradiance by `scale_to`, must
+        // give the albedos themselves.
+        let a = Vec3::new(1.0, 0.8, 0.6);
+        let b = Vec3::new(0.5, -0.3, 0.2);
+        let env = CubeMap::from_fn(32, |w| a + b * w.z);
+        let irr_over_pi = |n: Vec3| a + b * (2.0 / 3.0) * n.z;
+        let mut rng = crate::synth::Rng::new(5);
+        let rho: Vec<Vec3> = (0..40)
+            .map(|_| {
+                Vec3::new(rng.uniform(), rng.uniform(), rng.uniform()) * 0.8 + Vec3::splat(0.1)
+            })
+            .collect();
+        let points: Vec<Vec<(Vec3, Vec3)>> = rho
+            .iter()
+            .enumerate()
+            .map(|(p, r)| {
+                if p == 7 {
+                    return Vec::new(); // a point never seen
+                }
+                (0..60)
+                    .map(|t| {
+                        let n = Vec3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
+                        let highlight = if t % 5 == 0 {
+                            2.0 * rng.uniform() + 0.5
+                        } else {
+                            0.0
+                        };
+                        (n, *r * irr_over_pi(n) + Vec3::splat(highlight))
+                    })
+                    .collect()
+            })
+            .collect();
+        let fit = fit_diffuse(&points, 8).unwrap();
+        let k = fit.scale_to(&env).unwrap();
+        let mut worst = 0.0f32;
+        for (p, r) in rho.iter().enumerate() {
+            if p == 7 {
+                assert_eq!(fit.rho_d[p], Vec3::ZERO);
+                continue;
+            }
+            let got = fit.rho_d[p] / k;
+            worst = worst.max(((got - *r) / *r).abs().max_element());
+        }
+        assert!(worst < 0.03, "worst relative albedo error {worst}");
+        // The shading follows the irradiance's shape.
+        for n in [Vec3::Z, -Vec3::Z, Vec3::X] {
+            let want = irr_over_pi(n);
+            let got = fit.shading(n) * k;
+            assert!(
+                ((got - want) / want).abs().max_element() < 0.03,
+                "{got} vs {want} at {n}"
+            );
+        }
+        // A plain least-squares fit would be pulled up by the highlights.
+        let plain: f32 = points[0].iter().map(|(_, i)| i.x).sum::<f32>() / points[0].len() as f32;
+        let mean_diffuse: f32 = points[0]
+            .iter()
+            .map(|(n, _)| rho[0].x * irr_over_pi(*n).x)
+            .sum::<f32>()
+            / 60.0;
+        assert!(plain > 1.1 * mean_diffuse);
+    }
 
     #[test]
     fn trace_intersection_ratios_recover_known_relative_albedos() {

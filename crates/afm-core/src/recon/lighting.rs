@@ -199,50 +199,73 @@ impl DiffuseOperator {
         }
     }
 
-    /// Channel `c` of the diffuse radiance of every row under `e`.
-    fn apply(&self, c: usize, e: &[f32]) -> Vec<f32> {
-        let mut coarse = vec![0.0f32; self.coarse_len];
+    /// The three channels of the diffuse radiance of every row under `e` (one pass over the
+    /// cosine table for all three; each channel summed in the same order).
+    fn apply_rgb(&self, e: &[[f32; 3]]) -> Vec<[f32; 3]> {
+        let mut coarse = vec![[0.0f32; 3]; self.coarse_len];
         for (f, v) in e.iter().enumerate() {
-            coarse[self.coarse_of[f] as usize] += v * self.solid_angle_sr[f];
+            let t = &mut coarse[self.coarse_of[f] as usize];
+            for c in 0..3 {
+                t[c] += v[c] * self.solid_angle_sr[f];
+            }
         }
         self.cos_over_pi
             .par_chunks(self.coarse_len)
             .zip(self.rho_d.par_iter())
-            .map(|(row, rd)| rd[c] * row.iter().zip(&coarse).map(|(a, b)| a * b).sum::<f32>())
+            .map(|(row, rd)| {
+                let mut acc = [0.0f32; 3];
+                for (a, b) in row.iter().zip(&coarse) {
+                    for c in 0..3 {
+                        acc[c] += a * b[c];
+                    }
+                }
+                [rd[0] * acc[0], rd[1] * acc[1], rd[2] * acc[2]]
+            })
             .collect()
     }
 
-    /// The transpose of [`Self::apply`] applied to `x` (one value per row).
-    fn transpose(&self, c: usize, x: &[f32]) -> Vec<f32> {
-        let coarse = self
+    /// The transpose of [`Self::apply_rgb`] applied to `x` (three values per row). Rows are
+    /// summed in fixed blocks, then the blocks in order, so the result does not depend on
+    /// how rayon splits the work.
+    fn transpose_rgb(&self, x: &[[f32; 3]]) -> Vec<[f32; 3]> {
+        const BLOCK_ROWS: usize = 256;
+        let cl = self.coarse_len;
+        let partial: Vec<Vec<[f64; 3]>> = self
             .cos_over_pi
-            .par_chunks(self.coarse_len)
-            .zip(self.rho_d.par_iter().zip(x.par_iter()))
-            .fold(
-                || vec![0.0f64; self.coarse_len],
-                |mut acc, (row, (rd, xi))| {
-                    let s = (rd[c] * xi) as f64;
-                    if s != 0.0 {
-                        for (a, v) in acc.iter_mut().zip(row) {
-                            *a += s * *v as f64;
+            .par_chunks(cl * BLOCK_ROWS)
+            .enumerate()
+            .map(|(b, rows)| {
+                let mut acc = vec![[0.0f64; 3]; cl];
+                for (r, row) in rows.chunks(cl).enumerate() {
+                    let i = b * BLOCK_ROWS + r;
+                    let s: [f64; 3] = std::array::from_fn(|c| (self.rho_d[i][c] * x[i][c]) as f64);
+                    if s == [0.0; 3] {
+                        continue;
+                    }
+                    for (a, v) in acc.iter_mut().zip(row) {
+                        for c in 0..3 {
+                            a[c] += s[c] * *v as f64;
                         }
                     }
-                    acc
-                },
-            )
-            .reduce(
-                || vec![0.0f64; self.coarse_len],
-                |mut a, b| {
-                    for (x, y) in a.iter_mut().zip(b) {
-                        *x += y;
-                    }
-                    a
-                },
-            );
+                }
+                acc
+            })
+            .collect();
+        let mut coarse = vec![[0.0f64; 3]; cl];
+        for block in &partial {
+            for (a, b) in coarse.iter_mut().zip(block) {
+                for c in 0..3 {
+                    a[c] += b[c];
+                }
+            }
+        }
         self.coarse_of
             .iter()
             .zip(&self.solid_angle_sr)
-            .map(|(t, w)| (coarse[*t as usize] * *w as f64) as f32)
+            .map(|(t, w)| {
+                let v = coarse[*t as usize];
+                std::array::from_fn(|c| (v[c] * *w as f64) as f32)
+            })
             .collect()
     }
 
@@ -510,19 +533,30 @@ impl LightingProblem {
         let pred = self.predict(init);
         let mut before = 0.0;
         let mut after = 0.0;
-        let channels: Vec<(Vec<f32>, f64, f64, u64, f32)> = (0..3)
+        let mut e0: [Vec<f32>; 3] =
+            std::array::from_fn(|c| init.data.iter().map(|v| v[c]).collect());
+        let mut res0: [Vec<f32>; 3] = std::array::from_fn(|c| {
+            self.obs
+                .iter()
+                .zip(&pred)
+                .map(|(o, p)| o.specular_observed[c] - p[c])
+                .collect()
+        });
+        if params.presolve_method == Presolve::IrlsCg {
+            (e0, res0) = self.presolve_irls_rgb(e0, res0, params);
+        }
+        let starts: Vec<(usize, Vec<f32>, Vec<f32>)> = e0
+            .into_iter()
+            .zip(res0)
+            .enumerate()
+            .map(|(c, (e, r))| (c, e, r))
+            .collect();
+        let channels: Vec<(Vec<f32>, f64, f64, u64, f32)> = starts
             .into_par_iter()
-            .map(|c| {
-                let e0: Vec<f32> = init.data.iter().map(|v| v[c]).collect();
-                let res0: Vec<f32> = self
-                    .obs
-                    .iter()
-                    .zip(&pred)
-                    .map(|(o, p)| o.specular_observed[c] - p[c])
-                    .collect();
+            .map(|(c, e0, res0)| {
                 let (e0, res0) = match params.presolve_method {
                     Presolve::Bb => self.presolve_channel(c, e0, res0, params),
-                    Presolve::IrlsCg => self.presolve_channel_irls(c, e0, res0, params),
+                    Presolve::IrlsCg => (e0, res0),
                 };
                 self.walk_channel(
                     c,
@@ -592,6 +626,44 @@ impl LightingProblem {
                 for j in self.col_start[m] as usize..self.col_start[m + 1] as usize {
                     let i = self.col_row[j] as usize;
                     acc += rho[i] * self.col_value[j] * x[i];
+                }
+                acc
+            })
+            .collect()
+    }
+
+    /// `rho_s,i (K e)_i` for every row, the three channels in one pass over the kernel
+    /// (each summed in [`Self::apply`]'s order).
+    fn apply_rgb(&self, e: &[[f32; 3]]) -> Vec<[f32; 3]> {
+        (0..self.obs.len())
+            .into_par_iter()
+            .map(|i| {
+                let mut acc = [0.0f32; 3];
+                for k in self.row_start[i] as usize..self.row_start[i + 1] as usize {
+                    let v = e[self.row_texel[k] as usize];
+                    let kv = self.row_value[k];
+                    for c in 0..3 {
+                        acc[c] += v[c] * kv;
+                    }
+                }
+                let r = self.rho_s[i];
+                [acc[0] * r.x, acc[1] * r.y, acc[2] * r.z]
+            })
+            .collect()
+    }
+
+    /// `sum_i rho_s,i k_im x_i` for every texel `m`, the three channels in one pass.
+    fn transpose_rgb(&self, x: &[[f32; 3]]) -> Vec<[f32; 3]> {
+        (0..self.geo.len())
+            .into_par_iter()
+            .map(|m| {
+                let mut acc = [0.0f32; 3];
+                for j in self.col_start[m] as usize..self.col_start[m + 1] as usize {
+                    let i = self.col_row[j] as usize;
+                    let r = self.rho_s[i].to_array();
+                    for c in 0..3 {
+                        acc[c] += r[c] * self.col_value[j] * x[i][c];
+                    }
                 }
                 acc
             })
@@ -702,198 +774,288 @@ impl LightingProblem {
         }
         (e, res)
     }
+}
 
-    /// [`Presolve::IrlsCg`] on one channel; returns the lighting and its residuals.
-    fn presolve_channel_irls(
+/// The three channels of `v` as slices.
+fn refs(v: &[Vec<f32>; 3]) -> [&[f32]; 3] {
+    [&v[0], &v[1], &v[2]]
+}
+
+impl LightingProblem {
+    /// [`Presolve::IrlsCg`] on the three channels at once; returns the lighting and its
+    /// residuals per channel. The kernel products are memory-bound, so every product reads
+    /// the kernel once for all three channels; each channel keeps its own majoriser, free
+    /// set, CG scalars and step, so a channel's result does not depend on the others'.
+    #[allow(clippy::needless_range_loop)]
+    fn presolve_irls_rgb(
         &self,
-        c: usize,
-        mut e: Vec<f32>,
-        mut res: Vec<f32>,
+        mut e: [Vec<f32>; 3],
+        mut res: [Vec<f32>; 3],
         p: &WalkParams,
-    ) -> (Vec<f32>, Vec<f32>) {
+    ) -> ([Vec<f32>; 3], [Vec<f32>; 3]) {
         if p.presolve_iterations == 0 || p.presolve_rounds == 0 || self.obs.is_empty() {
             return (e, res);
         }
-        let k_texels = e.len();
+        let k_texels = e[0].len();
         let w: Vec<f32> = self.obs.iter().map(|o| o.weight).collect();
-        let rho: Vec<f32> = self.rho_s.iter().map(|r| r[c]).collect();
         let diffuse = self.diffuse.as_ref().filter(|_| p.presolve_diffuse);
         // Normalised by the specular signal either way, so that lambda keeps its weight.
-        let z: f64 = self
-            .obs
-            .iter()
-            .zip(&w)
-            .map(|(o, wi)| (wi * o.specular_observed[c] * o.specular_observed[c]) as f64)
-            .sum::<f64>()
-            .max(1e-30);
-        let y: Vec<f32> = match diffuse {
+        let z: [f64; 3] = std::array::from_fn(|c| {
+            self.obs
+                .iter()
+                .zip(&w)
+                .map(|(o, wi)| (wi * o.specular_observed[c] * o.specular_observed[c]) as f64)
+                .sum::<f64>()
+                .max(1e-30)
+        });
+        let y: [Vec<f32>; 3] = std::array::from_fn(|c| match diffuse {
             Some(_) => self.obs.iter().map(|o| o.observed[c]).collect(),
             None => self.obs.iter().map(|o| o.specular_observed[c]).collect(),
+        });
+        let interleave = |v: [&[f32]; 3]| -> Vec<[f32; 3]> {
+            (0..v[0].len())
+                .map(|i| [v[0][i], v[1][i], v[2][i]])
+                .collect()
+        };
+        let split = |v: Vec<[f32; 3]>| -> [Vec<f32>; 3] {
+            std::array::from_fn(|c| v.iter().map(|x| x[c]).collect())
         };
         // The forward operator and its transpose (diffuse included where asked).
-        let forward = |e: &[f32]| -> Vec<f32> {
-            let mut out = self.apply(&rho, e);
+        let forward = |e: [&[f32]; 3]| -> [Vec<f32>; 3] {
+            let e3 = interleave(e);
+            let mut out = self.apply_rgb(&e3);
             if let Some(d) = diffuse {
-                for (a, b) in out.iter_mut().zip(d.apply(c, e)) {
-                    *a += b;
+                for (a, b) in out.iter_mut().zip(d.apply_rgb(&e3)) {
+                    for c in 0..3 {
+                        a[c] += b[c];
+                    }
                 }
             }
-            out
+            split(out)
         };
-        let adjoint = |x: &[f32]| -> Vec<f32> {
-            let mut out = self.transpose_apply_unweighted(&rho, x);
+        let adjoint = |x: [&[f32]; 3]| -> [Vec<f32>; 3] {
+            let x3 = interleave(x);
+            let mut out = self.transpose_rgb(&x3);
             if let Some(d) = diffuse {
-                for (a, b) in out.iter_mut().zip(d.transpose(c, x)) {
-                    *a += b;
+                for (a, b) in out.iter_mut().zip(d.transpose_rgb(&x3)) {
+                    for c in 0..3 {
+                        a[c] += b[c];
+                    }
                 }
             }
-            out
+            split(out)
         };
         if diffuse.is_some() {
-            let pred = forward(&e);
-            res = y.iter().zip(&pred).map(|(a, b)| a - b).collect();
+            let pred = forward(refs(&e));
+            res = std::array::from_fn(|c| y[c].iter().zip(&pred[c]).map(|(a, b)| a - b).collect());
         }
-        let mean_e = (e.iter().map(|v| *v as f64).sum::<f64>() / k_texels as f64).max(1e-12);
-        let prior_scale = p.lambda as f64 / (k_texels as f64 * mean_e.powf(p.exponent as f64));
-        let eps2 = (0.01 * mean_e).powi(2);
         let half_p = 0.5 * p.exponent as f64;
-        let f_of = |e: &[f32], res: &[f32]| -> f64 {
-            let (data, prior) = self.data_and_prior(e, res, &w, z, p.exponent, eps2);
-            data + prior * prior_scale
+        let mut prior_scale = [0.0f64; 3];
+        let mut eps2 = [0.0f64; 3];
+        for c in 0..3 {
+            let mean_e = (e[c].iter().map(|v| *v as f64).sum::<f64>() / k_texels as f64).max(1e-12);
+            prior_scale[c] = p.lambda as f64 / (k_texels as f64 * mean_e.powf(p.exponent as f64));
+            eps2[c] = (0.01 * mean_e).powi(2);
+        }
+        let f_of = |c: usize, e: &[f32], res: &[f32]| -> f64 {
+            let (data, prior) = self.data_and_prior(e, res, &w, z[c], p.exponent, eps2[c]);
+            data + prior * prior_scale[c]
         };
-        let diffuse_diag = diffuse.map(|d| d.diag(c, &w));
         // Data part of the Hessian's diagonal: 2 / z sum_i w_i (rho_i k_im)^2.
-        let data_diag: Vec<f64> = (0..k_texels)
+        let diffuse_diag: Option<[Vec<f64>; 3]> =
+            diffuse.map(|d| std::array::from_fn(|c| d.diag(c, &w)));
+        let data_diag: Vec<[f64; 3]> = (0..k_texels)
             .into_par_iter()
             .map(|m| {
-                let mut acc = 0.0f64;
+                let mut acc = [0.0f64; 3];
                 for j in self.col_start[m] as usize..self.col_start[m + 1] as usize {
                     let i = self.col_row[j] as usize;
-                    let k = (rho[i] * self.col_value[j]) as f64;
-                    acc += w[i] as f64 * k * k;
+                    let r = self.rho_s[i].to_array();
+                    for c in 0..3 {
+                        let k = (r[c] * self.col_value[j]) as f64;
+                        acc[c] += w[i] as f64 * k * k;
+                    }
                 }
-                let dd = diffuse_diag.as_ref().map_or(0.0, |d| d[m]);
-                2.0 * (acc + dd) / z
+                std::array::from_fn(|c| {
+                    let dd = diffuse_diag.as_ref().map_or(0.0, |d| d[c][m]);
+                    2.0 * (acc[c] + dd) / z[c]
+                })
             })
             .collect();
-        let mut f = f_of(&e, &res);
+        let mut f: [f64; 3] = std::array::from_fn(|c| f_of(c, &e[c], &res[c]));
+        // Channels still descending (a channel whose step found no decrease stops).
+        let mut live = [true; 3];
         for _ in 0..p.presolve_rounds {
+            if !live.iter().any(|l| *l) {
+                break;
+            }
             // The quadratic majoriser: c_mj d^2 per directed neighbour pair, with
             // c_mj = 0.5 * (p / 2) (d0^2 + eps2)^(p / 2 - 1), times the prior scale.
-            let cw: Vec<[f64; 4]> = (0..k_texels)
-                .map(|m| {
-                    let mut out = [0.0f64; 4];
-                    for (slot, &j) in self.neighbours[m].iter().enumerate() {
-                        let d = (e[m] - e[j as usize]) as f64;
-                        out[slot] = prior_scale * 0.5 * half_p * (d * d + eps2).powf(half_p - 1.0);
-                    }
-                    out
-                })
-                .collect();
+            let cw: [Vec<[f64; 4]>; 3] = std::array::from_fn(|c| {
+                (0..k_texels)
+                    .map(|m| {
+                        let mut out = [0.0f64; 4];
+                        for (slot, &j) in self.neighbours[m].iter().enumerate() {
+                            let d = (e[c][m] - e[c][j as usize]) as f64;
+                            out[slot] = prior_scale[c]
+                                * 0.5
+                                * half_p
+                                * (d * d + eps2[c]).powf(half_p - 1.0);
+                        }
+                        out
+                    })
+                    .collect()
+            });
             // Gradient and Hessian-vector product of the quadratic (prior part).
-            let prior_apply = |v: &[f32]| -> Vec<f64> {
+            let prior_apply = |c: usize, v: &[f32]| -> Vec<f64> {
                 let mut out = vec![0.0f64; k_texels];
                 for m in 0..k_texels {
                     for (slot, &j) in self.neighbours[m].iter().enumerate() {
-                        let d = 2.0 * cw[m][slot] * (v[m] - v[j as usize]) as f64;
+                        let d = 2.0 * cw[c][m][slot] * (v[m] - v[j as usize]) as f64;
                         out[m] += d;
                         out[j as usize] -= d;
                     }
                 }
                 out
             };
-            let mut prior_diag = vec![0.0f64; k_texels];
-            for m in 0..k_texels {
-                for (slot, &j) in self.neighbours[m].iter().enumerate() {
-                    if j as usize != m {
-                        prior_diag[m] += 2.0 * cw[m][slot];
-                        prior_diag[j as usize] += 2.0 * cw[m][slot];
+            let mut precond: [Vec<f64>; 3] = std::array::from_fn(|_| vec![0.0f64; k_texels]);
+            for (c, pc) in precond.iter_mut().enumerate() {
+                let mut prior_diag = vec![0.0f64; k_texels];
+                for m in 0..k_texels {
+                    for (slot, &j) in self.neighbours[m].iter().enumerate() {
+                        if j as usize != m {
+                            prior_diag[m] += 2.0 * cw[c][m][slot];
+                            prior_diag[j as usize] += 2.0 * cw[c][m][slot];
+                        }
+                    }
+                }
+                for m in 0..k_texels {
+                    pc[m] = 1.0 / (data_diag[m][c] + prior_diag[m]).max(1e-30);
+                }
+            }
+            let wres: [Vec<f32>; 3] =
+                std::array::from_fn(|c| res[c].iter().zip(&w).map(|(a, b)| a * b).collect());
+            let g_data = adjoint(refs(&wres));
+            let grad: [Vec<f64>; 3] = std::array::from_fn(|c| {
+                let g_prior = prior_apply(c, &e[c]);
+                (0..k_texels)
+                    .map(|m| -2.0 * g_data[c][m] as f64 / z[c] + g_prior[m])
+                    .collect()
+            });
+            // Texels at zero that the gradient pushes below zero stay there this round.
+            let free: [Vec<bool>; 3] = std::array::from_fn(|c| {
+                (0..k_texels)
+                    .map(|m| live[c] && (e[c][m] > 0.0 || grad[c][m] < 0.0))
+                    .collect()
+            });
+            let hess = |v: &[Vec<f32>; 3]| -> [Vec<f64>; 3] {
+                let kv = forward(refs(v));
+                let wkv: [Vec<f32>; 3] =
+                    std::array::from_fn(|c| kv[c].iter().zip(&w).map(|(a, b)| a * b).collect());
+                let at = adjoint(refs(&wkv));
+                std::array::from_fn(|c| {
+                    let pv = prior_apply(c, &v[c]);
+                    (0..k_texels)
+                        .map(|m| {
+                            if free[c][m] {
+                                2.0 * at[c][m] as f64 / z[c] + pv[m]
+                            } else {
+                                0.0
+                            }
+                        })
+                        .collect()
+                })
+            };
+            // PCG on H s = -grad over the free texels, from s = 0, per channel.
+            let mut r: [Vec<f64>; 3] = std::array::from_fn(|c| {
+                (0..k_texels)
+                    .map(|m| if free[c][m] { -grad[c][m] } else { 0.0 })
+                    .collect()
+            });
+            let mut zv: [Vec<f64>; 3] =
+                std::array::from_fn(|c| r[c].iter().zip(&precond[c]).map(|(a, b)| a * b).collect());
+            let mut dir = zv.clone();
+            let mut rz: [f64; 3] =
+                std::array::from_fn(|c| r[c].iter().zip(&zv[c]).map(|(a, b)| a * b).sum());
+            let rz0 = rz;
+            let mut cg_on: [bool; 3] = std::array::from_fn(|c| live[c]);
+            let mut s: [Vec<f64>; 3] = std::array::from_fn(|_| vec![0.0f64; k_texels]);
+            for _ in 0..p.presolve_iterations {
+                for c in 0..3 {
+                    if rz[c] <= 1e-12 * rz0[c] || rz[c] <= 0.0 {
+                        cg_on[c] = false;
+                    }
+                }
+                if !cg_on.iter().any(|v| *v) {
+                    break;
+                }
+                let dir32: [Vec<f32>; 3] = std::array::from_fn(|c| {
+                    if cg_on[c] {
+                        dir[c].iter().map(|v| *v as f32).collect()
+                    } else {
+                        vec![0.0f32; k_texels]
+                    }
+                });
+                let hd = hess(&dir32);
+                for c in 0..3 {
+                    if !cg_on[c] {
+                        continue;
+                    }
+                    let dhd: f64 = dir[c].iter().zip(&hd[c]).map(|(a, b)| a * b).sum();
+                    if dhd <= 0.0 {
+                        cg_on[c] = false;
+                        continue;
+                    }
+                    let alpha = rz[c] / dhd;
+                    for m in 0..k_texels {
+                        s[c][m] += alpha * dir[c][m];
+                        r[c][m] -= alpha * hd[c][m];
+                    }
+                    for m in 0..k_texels {
+                        zv[c][m] = r[c][m] * precond[c][m];
+                    }
+                    let rz_new: f64 = r[c].iter().zip(&zv[c]).map(|(a, b)| a * b).sum();
+                    let beta = rz_new / rz[c];
+                    rz[c] = rz_new;
+                    for m in 0..k_texels {
+                        dir[c][m] = zv[c][m] + beta * dir[c][m];
                     }
                 }
             }
-            let wres: Vec<f32> = res.iter().zip(&w).map(|(a, b)| a * b).collect();
-            let g_data = adjoint(&wres);
-            let g_prior = prior_apply(&e);
-            let grad: Vec<f64> = (0..k_texels)
-                .map(|m| -2.0 * g_data[m] as f64 / z + g_prior[m])
-                .collect();
-            // Texels at zero that the gradient pushes below zero stay there this round.
-            let free: Vec<bool> = (0..k_texels).map(|m| e[m] > 0.0 || grad[m] < 0.0).collect();
-            let precond: Vec<f64> = (0..k_texels)
-                .map(|m| 1.0 / (data_diag[m] + prior_diag[m]).max(1e-30))
-                .collect();
-            let hess = |v: &[f32]| -> Vec<f64> {
-                let kv = forward(v);
-                let wkv: Vec<f32> = kv.iter().zip(&w).map(|(a, b)| a * b).collect();
-                let at = adjoint(&wkv);
-                let pv = prior_apply(v);
-                (0..k_texels)
-                    .map(|m| {
-                        if free[m] {
-                            2.0 * at[m] as f64 / z + pv[m]
-                        } else {
-                            0.0
-                        }
-                    })
-                    .collect()
-            };
-            // PCG on H s = -grad over the free texels, from s = 0.
-            let mut r: Vec<f64> = (0..k_texels)
-                .map(|m| if free[m] { -grad[m] } else { 0.0 })
-                .collect();
-            let mut zv: Vec<f64> = r.iter().zip(&precond).map(|(a, b)| a * b).collect();
-            let mut dir = zv.clone();
-            let mut rz: f64 = r.iter().zip(&zv).map(|(a, b)| a * b).sum();
-            let rz0 = rz;
-            let mut s = vec![0.0f64; k_texels];
-            for _ in 0..p.presolve_iterations {
-                if rz <= 1e-12 * rz0 || rz <= 0.0 {
-                    break;
-                }
-                let dir32: Vec<f32> = dir.iter().map(|v| *v as f32).collect();
-                let hd = hess(&dir32);
-                let dhd: f64 = dir.iter().zip(&hd).map(|(a, b)| a * b).sum();
-                if dhd <= 0.0 {
-                    break;
-                }
-                let alpha = rz / dhd;
-                for m in 0..k_texels {
-                    s[m] += alpha * dir[m];
-                    r[m] -= alpha * hd[m];
-                }
-                for m in 0..k_texels {
-                    zv[m] = r[m] * precond[m];
-                }
-                let rz_new: f64 = r.iter().zip(&zv).map(|(a, b)| a * b).sum();
-                let beta = rz_new / rz;
-                rz = rz_new;
-                for m in 0..k_texels {
-                    dir[m] = zv[m] + beta * dir[m];
-                }
-            }
-            // Projected backtracking along s on the smoothed objective.
-            let mut t = 1.0f64;
-            let mut accepted = false;
+            // Projected backtracking along s on the smoothed objective, per channel.
+            let mut t = [1.0f64; 3];
+            let mut pending = live;
             for _ in 0..12 {
-                let e_new: Vec<f32> = e
-                    .iter()
-                    .zip(&s)
-                    .map(|(v, sv)| (*v as f64 + t * sv).max(0.0) as f32)
-                    .collect();
-                let pred = forward(&e_new);
-                let res_new: Vec<f32> = y.iter().zip(&pred).map(|(a, b)| a - b).collect();
-                let f_new = f_of(&e_new, &res_new);
-                if f_new < f {
-                    e = e_new;
-                    res = res_new;
-                    f = f_new;
-                    accepted = true;
+                if !pending.iter().any(|v| *v) {
                     break;
                 }
-                t *= 0.5;
+                let e_new: [Vec<f32>; 3] = std::array::from_fn(|c| {
+                    e[c].iter()
+                        .zip(&s[c])
+                        .map(|(v, sv)| (*v as f64 + t[c] * sv).max(0.0) as f32)
+                        .collect()
+                });
+                let pred = forward(refs(&e_new));
+                for c in 0..3 {
+                    if !pending[c] {
+                        continue;
+                    }
+                    let res_new: Vec<f32> = y[c].iter().zip(&pred[c]).map(|(a, b)| a - b).collect();
+                    let f_new = f_of(c, &e_new[c], &res_new);
+                    if f_new < f[c] {
+                        e[c] = e_new[c].clone();
+                        res[c] = res_new;
+                        f[c] = f_new;
+                        pending[c] = false;
+                    } else {
+                        t[c] *= 0.5;
+                    }
+                }
             }
-            if !accepted {
-                break;
+            for c in 0..3 {
+                if pending[c] {
+                    live[c] = false;
+                }
             }
         }
         (e, res)
@@ -1139,30 +1301,106 @@ mod tests {
         let obs = observations(&env, &mats[0], 300, 5);
         let problem = LightingProblem::new(n, obs.clone(), &mats).with_diffuse(&mats, 8);
         let d = problem.diffuse.as_ref().unwrap();
-        let e = vec![2.0f32; problem.geo.len()];
+        let e = vec![[2.0f32; 3]; problem.geo.len()];
+        let pred = d.apply_rgb(&e);
         for c in 0..3 {
-            let pred = d.apply(c, &e);
             for (p, o) in pred.iter().zip(&obs) {
                 let want = 2.0 * mats[0].rho_d[c];
                 assert!(
-                    (p - want).abs() < 0.01 * want,
-                    "{p} vs {want} at {:?}",
+                    (p[c] - want).abs() < 0.01 * want,
+                    "{} vs {want} at {:?}",
+                    p[c],
                     o.normal_world
                 );
             }
         }
-        // <D e, x> = <e, D^T x> for arbitrary vectors.
+        // <A e, x> = <e, A^T x> for arbitrary vectors, per channel, for the diffuse operator
+        // and for the specular kernel.
         let mut rng = Rng::new(9);
-        let e: Vec<f32> = (0..problem.geo.len()).map(|_| rng.uniform()).collect();
-        let x: Vec<f32> = (0..obs.len()).map(|_| rng.normal()).collect();
-        let de = d.apply(1, &e);
-        let dtx = d.transpose(1, &x);
-        let lhs: f64 = de.iter().zip(&x).map(|(a, b)| (a * b) as f64).sum();
-        let rhs: f64 = e.iter().zip(&dtx).map(|(a, b)| (a * b) as f64).sum();
-        assert!(
-            (lhs - rhs).abs() < 1e-4 * lhs.abs().max(1.0),
-            "{lhs} vs {rhs}"
+        let e: Vec<[f32; 3]> = (0..problem.geo.len())
+            .map(|_| [rng.uniform(), rng.uniform(), rng.uniform()])
+            .collect();
+        let x: Vec<[f32; 3]> = (0..obs.len())
+            .map(|_| [rng.normal(), rng.normal(), rng.normal()])
+            .collect();
+        let glossy = vec![Microfacet::new(
+            Vec3::new(0.5, 0.25, 0.8),
+            Vec3::new(1.0, 2.0, 3.0),
+            TabulatedNdf::ggx(0.2),
+        )];
+        let kernel = LightingProblem::new(n, obs.clone(), &glossy);
+        let pairs = [
+            (d.apply_rgb(&e), d.transpose_rgb(&x)),
+            (kernel.apply_rgb(&e), kernel.transpose_rgb(&x)),
+        ];
+        for (ae, atx) in pairs {
+            for c in 0..3 {
+                let lhs: f64 = ae.iter().zip(&x).map(|(a, b)| (a[c] * b[c]) as f64).sum();
+                let rhs: f64 = e.iter().zip(&atx).map(|(a, b)| (a[c] * b[c]) as f64).sum();
+                assert!(
+                    lhs.abs() > 1e-3 && (lhs - rhs).abs() < 1e-4 * lhs.abs().max(1.0),
+                    "channel {c}: {lhs} vs {rhs}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn rgb_presolve_keeps_the_channels_independent() {
+        // The three channels share every kernel pass but nothing else: solving the data
+        // (a, b, c) and the data (a, a, a) must give the same channel a, bit for bit.
+        let n = 8;
+        let truth = Procedural::Studio.to_cubemap(n);
+        let lighting = Lighting::new(truth.clone());
+        let mat = Microfacet::new(
+            Vec3::new(0.3, 0.5, 0.2),
+            Vec3::new(2.0, 6.0, 12.0),
+            TabulatedNdf::ggx(0.15),
         );
+        let obs = observations(&lighting, &mat, 400, 3);
+        let params = WalkParams {
+            presolve_iterations: 10,
+            presolve_rounds: 3,
+            ..Default::default()
+        };
+        let init = flat_like(&truth);
+        let run = |obs: Vec<LightingObservation>, mat: &Microfacet| {
+            let mats = vec![*mat];
+            let problem = LightingProblem::new(n, obs, &mats).with_diffuse(&mats, 4);
+            let pred = problem.predict(&init);
+            let e0: [Vec<f32>; 3] =
+                std::array::from_fn(|c| init.data.iter().map(|v| v[c]).collect());
+            let res0: [Vec<f32>; 3] = std::array::from_fn(|c| {
+                problem
+                    .obs
+                    .iter()
+                    .zip(&pred)
+                    .map(|(o, p)| o.specular_observed[c] - p[c])
+                    .collect()
+            });
+            problem.presolve_irls_rgb(e0, res0, &params).0
+        };
+        let rgb = run(obs.clone(), &mat);
+        let red = |v: Vec3| Vec3::splat(v.x);
+        let obs_red: Vec<LightingObservation> = obs
+            .iter()
+            .map(|o| LightingObservation {
+                specular_observed: red(o.specular_observed),
+                observed: red(o.observed),
+                ..*o
+            })
+            .collect();
+        let mut mat_red = mat;
+        mat_red.rho_d = red(mat.rho_d);
+        mat_red.rho_s = red(mat.rho_s);
+        let solo = run(obs_red, &mat_red);
+        assert_eq!(rgb[0], solo[0]);
+        assert_eq!(solo[0], solo[1]);
+        assert_eq!(solo[0], solo[2]);
+        // Not a vacuous comparison: the solve moved, and the channels differ.
+        let start: Vec<f32> = init.data.iter().map(|v| v.x).collect();
+        assert_ne!(rgb[0], start);
+        assert_ne!(rgb[0], rgb[2]);
     }
 
     #[test]

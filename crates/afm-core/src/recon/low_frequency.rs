@@ -237,7 +237,7 @@ pub fn apply(env: &CubeMap, coeffs: &[[f32; SH_COUNT]; 3]) -> CubeMap {
 }
 
 /// Cholesky solve of the symmetric positive definite `a x = b` (`None` if not definite).
-fn solve_spd(a: &[f64], b: &[f64], n: usize) -> Option<Vec<f64>> {
+pub(crate) fn solve_spd(a: &[f64], b: &[f64], n: usize) -> Option<Vec<f64>> {
     let mut l = vec![0.0f64; n * n];
     for i in 0..n {
         for j in 0..=i {

@@ -74,6 +74,13 @@ pub struct Params {
     pub tau_r_decay: f32,
     /// Energy kept by the NDF footprint after the first estimate (§4.4: 95%).
     pub footprint_energy: f32,
+    /// Measure the initial NDF's footprint (§4.4's 95% angle, times 1.2) as in
+    /// [`Params::bandwidth_from_core`]: the smaller of the 95%-energy angle and the
+    /// Beckmann-equivalent 95% angle of the NDF's core (not in the paper). The first NDF is
+    /// fitted with `rho_d = 0` to traces whose slow diffuse ramps the shock filter turns into
+    /// edges, so its tail carries the diffuse reflection; a footprint that keeps the tail
+    /// lets every later NDF keep mimicking the diffuse albedo.
+    pub footprint_from_core: bool,
     /// Energy defining the BRDFs' bandwidth for the coarse-to-fine halt (§4.3: 95%).
     pub bandwidth_energy: f32,
     /// Finest cube map of the lighting (§3: 6 x 128 x 128).
@@ -122,10 +129,24 @@ pub struct Params {
     /// Eq. 17's `rho'` leaves this fraction of the initial lighting's texels at zero (0:
     /// the paper's minimum; see [`init::diffuse_correction`]). Our initial lighting has
     /// over 10% of its texels at exactly zero, so the minimum removes nothing and broad
-    /// specular lobes carry the diffuse reflection from then on; 0.3 removes it.
+    /// specular lobes carry the diffuse reflection from then on; 0.3 removes it. Used only
+    /// where the initialisation starts from `rho_d = 0` (`diffuse_init` off or failed).
     pub diffuse_correction_quantile: f32,
     /// Observations per point the refinement uses at most (evenly thinned).
     pub refine_observations: usize,
+    /// Start from a Lambertian fit ([`init::fit_diffuse`]) instead of the paper's
+    /// `rho_d = 0` (not in the paper): the first NDFs, the relative specular albedos and
+    /// the initial lighting then come from the traces with that diffuse prediction
+    /// removed, and eq. 17 is skipped. With `rho_d = 0` the shock filter sharpens each
+    /// trace's slow diffuse ramp into an edge, the first NDF grows a tail wide enough to
+    /// explain it (3.6 times the true 95% angle on a Beckmann 0.15 sphere), and the
+    /// footprint drawn from it lets every later NDF keep carrying diffuse reflection.
+    /// Measured (relit error, 24x24 points, 4 iterations): a GGX 0.05 sphere at 384 px
+    /// 16.1% -> 4.1%, a Beckmann 0.15 sphere at 160 px 16.4% -> 4.7%, the demo's patchwork
+    /// 17.8% -> 13.8%.
+    pub diffuse_init: bool,
+    /// Alternations of that fit.
+    pub diffuse_init_rounds: usize,
     /// The albedo fit keeps a specular term only where it lowers the diffuse-only
     /// residual by this fraction ([`albedo::fit_albedo_selected`]; 0, the default, always
     /// keeps it: at 0.3 the demo's relit error rose from 17.7% to 19.6% and the
@@ -159,6 +180,7 @@ impl Default for Params {
             tau_r_fraction: 0.1,
             tau_r_decay: 0.9,
             footprint_energy: 0.95,
+            footprint_from_core: false,
             bandwidth_energy: 0.95,
             lighting_max_n: 128,
             lighting_min_n: 8,
@@ -175,6 +197,8 @@ impl Default for Params {
             refine_sharpened: true,
             diffuse_correction_quantile: 0.3,
             refine_observations: 160,
+            diffuse_init: true,
+            diffuse_init_rounds: 8,
             specular_min_gain: 0.0,
             low_frequency_lighting: false,
             low_frequency_rows: 30000,
@@ -400,6 +424,39 @@ impl<'a> Solver<'a> {
         let tr = self.traces;
         let nf = tr.n_frames();
         let np = tr.n_points();
+        // The Lambertian start (off: the paper's rho_d = 0).
+        let diffuse = if self.params.diffuse_init {
+            self.progress.stage("initialisation: diffuse fit", 1);
+            let per_point: Vec<Vec<(Vec3, Vec3)>> = (0..np)
+                .into_par_iter()
+                .map(|p| {
+                    if tr.count_valid(p) < self.params.min_observations {
+                        return Vec::new();
+                    }
+                    let frames: Vec<usize> =
+                        (0..nf).filter(|&f| tr.valid[tr.index(p, f)]).collect();
+                    let stride = frames.len().div_ceil(64).max(1);
+                    frames
+                        .iter()
+                        .step_by(stride)
+                        .map(|&f| (tr.normal_world(p, f), tr.radiance[tr.index(p, f)]))
+                        .collect()
+                })
+                .collect();
+            let fit = init::fit_diffuse(&per_point, self.params.diffuse_init_rounds);
+            self.progress.advance(1);
+            fit
+        } else {
+            None
+        };
+        // The traces with the diffuse prediction removed (the whole traces without it).
+        let specular_part = |p: usize, f: usize| -> Vec3 {
+            let v = tr.radiance[tr.index(p, f)];
+            match &diffuse {
+                Some(d) => (v - d.predict(p, tr.normal_world(p, f))).max(Vec3::ZERO),
+                None => v,
+            }
+        };
         self.progress.stage("initialisation: first NDFs", np as u64);
         let mut points: Vec<PointState> = (0..np)
             .into_par_iter()
@@ -411,7 +468,7 @@ impl<'a> Solver<'a> {
                     let i = tr.index(p, f);
                     if tr.valid[i] {
                         cur.push((
-                            init::lum(tr.radiance[i]),
+                            init::lum(specular_part(p, f)),
                             mirror(tr.normal_world(p, f), tr.view_world(p, f)),
                         ));
                     } else if !cur.is_empty() {
@@ -429,8 +486,13 @@ impl<'a> Solver<'a> {
                 self.progress.advance(1);
                 let (ndf, crossed) = match first {
                     Some(ndf) => {
-                        let lambda = (1.2 * ndf.energy_angle_rad(self.params.footprint_energy))
-                            .clamp(0.02, std::f32::consts::FRAC_PI_2);
+                        let lambda = (1.2
+                            * bandwidth_angle_rad(
+                                &ndf,
+                                self.params.footprint_energy,
+                                self.params.footprint_from_core,
+                            ))
+                        .clamp(0.02, std::f32::consts::FRAC_PI_2);
                         (ndf.with_lambda(lambda), true)
                     }
                     None => (TabulatedNdf::beckmann(0.3), false),
@@ -456,7 +518,7 @@ impl<'a> Solver<'a> {
                 }
                 let vals: Vec<(usize, f32)> = (0..nf)
                     .filter(|&f| tr.valid[tr.index(p, f)])
-                    .map(|f| (f, init::lum(tr.radiance[tr.index(p, f)])))
+                    .map(|f| (f, init::lum(specular_part(p, f))))
                     .collect();
                 let floor = vals.iter().map(|v| v.1).fold(f32::INFINITY, f32::min);
                 let stride = (vals.len() / 120).max(1);
@@ -487,7 +549,7 @@ impl<'a> Solver<'a> {
                     }
                     let n = tr.normal_world(p, f);
                     let v = tr.view_world(p, f);
-                    Some((mirror(n, v), tr.radiance[i] / rho, n.dot(v)))
+                    Some((mirror(n, v), specular_part(p, f) / rho, n.dot(v)))
                 })
             })
             .collect();
@@ -509,11 +571,24 @@ impl<'a> Solver<'a> {
             },
             converged: false,
         };
+        // The Lambertian fit's albedos in the initial lighting's units.
+        let diffuse_scale = diffuse.as_ref().and_then(|d| d.scale_to(&e0));
+        if let (Some(d), Some(k)) = (&diffuse, diffuse_scale) {
+            for (p, ps) in ck.points.iter_mut().enumerate() {
+                if ps.seen {
+                    ps.rho_d = (d.rho_d[p] / k).to_array();
+                }
+            }
+        }
         let t1 = Instant::now();
-        let (env, levels) = self.solve_lighting(&ck, &e0, None, 0)?;
-        // Eq. 17: the diffuse reflection baked into the lighting (rho_d = 0 so far).
-        let (env, rho_correction) =
-            init::diffuse_correction(&env, self.params.diffuse_correction_quantile);
+        let (env, levels) =
+            self.solve_lighting(&ck, &e0, diffuse_scale.is_some().then_some(&e0), 0)?;
+        // Eq. 17: the diffuse reflection baked into the lighting (where rho_d = 0 so far).
+        let (env, rho_correction) = if diffuse_scale.is_some() {
+            (env, Vec3::ZERO)
+        } else {
+            init::diffuse_correction(&env, self.params.diffuse_correction_quantile)
+        };
         self.set_lighting(&mut ck, env);
         ck.seconds.lighting += t1.elapsed().as_secs_f64();
         let objective = self.objective(&ck);
@@ -525,7 +600,11 @@ impl<'a> Solver<'a> {
             ..Default::default()
         });
         self.progress.message(&format!(
-            "initialisation: objective {objective:.4} (eq. 17 diffuse correction rho' = {:.3}, {:.3}, {:.3})",
+            "initialisation: objective {objective:.4} ({}; eq. 17 diffuse correction rho' = {:.3}, {:.3}, {:.3})",
+            match diffuse_scale {
+                Some(_) => "Lambertian start",
+                None => "rho_d = 0",
+            },
             rho_correction.x, rho_correction.y, rho_correction.z
         ));
         Ok(ck)
