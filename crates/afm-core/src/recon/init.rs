@@ -207,7 +207,35 @@ pub struct DiffuseFit {
     pub coeffs: [[f32; SH_COUNT]; 3],
 }
 
+/// Irradiance / pi of a lighting with SH coefficients `L` is `(A_l / pi) L_lm`, with
+/// `A_0 / pi = 1`, `A_1 / pi = 2 / 3`, `A_2 / pi = 1 / 4` (Ramamoorthi and Hanrahan 2001).
+const SH_IRRADIANCE_OVER_PI: [f32; SH_COUNT] = [
+    1.0,
+    2.0 / 3.0,
+    2.0 / 3.0,
+    2.0 / 3.0,
+    0.25,
+    0.25,
+    0.25,
+    0.25,
+    0.25,
+];
+
 impl DiffuseFit {
+    /// The order-2 lighting whose irradiance / pi is the shading (clamped at zero), at
+    /// `n` texels per cube edge.
+    pub fn lighting(&self, n: usize) -> CubeMap {
+        CubeMap::from_fn(n, |w| {
+            let y = sh9(w);
+            Vec3::from_array(std::array::from_fn(|c| {
+                (0..SH_COUNT)
+                    .map(|k| self.coeffs[c][k] / SH_IRRADIANCE_OVER_PI[k] * y[k])
+                    .sum::<f32>()
+                    .max(0.0)
+            }))
+        })
+    }
+
     /// The shading at world normal `n` (clamped at zero).
     pub fn shading(&self, n: Vec3) -> Vec3 {
         let y = sh9(n);
@@ -231,19 +259,6 @@ impl DiffuseFit {
     /// least-squares match of `S` to the order-2 projection of `Irr(env) / pi`. `None`
     /// where `env` has no such component.
     pub fn scale_to(&self, env: &CubeMap) -> Option<Vec3> {
-        // Irradiance / pi of a lighting with SH coefficients L: (A_l / pi) L_lm, with
-        // A_0 / pi = 1, A_1 / pi = 2 / 3, A_2 / pi = 1 / 4 (Ramamoorthi and Hanrahan 2001).
-        const BAND: [f32; SH_COUNT] = [
-            1.0,
-            2.0 / 3.0,
-            2.0 / 3.0,
-            2.0 / 3.0,
-            0.25,
-            0.25,
-            0.25,
-            0.25,
-            0.25,
-        ];
         let geo = CubeGeometry::new(env.n);
         let mut proj = [[0.0f64; SH_COUNT]; 3];
         for (k, d) in geo.direction.iter().enumerate() {
@@ -260,7 +275,7 @@ impl DiffuseFit {
             let (mut num, mut den) = (0.0f64, 0.0f64);
             for j in 0..SH_COUNT {
                 let b = self.coeffs[c][j] as f64;
-                num += b * BAND[j] as f64 * proj[c][j];
+                num += b * SH_IRRADIANCE_OVER_PI[j] as f64 * proj[c][j];
                 den += b * b;
             }
             k[c] = if den > 0.0 { (num / den) as f32 } else { 0.0 };
@@ -640,6 +655,21 @@ mod tests {
             assert!(
                 ((got - want) / want).abs().max_element() < 0.03,
                 "{got} vs {want} at {n}"
+            );
+        }
+        // Its lighting has that shading as irradiance, and is E itself up to the scale.
+        let own = crate::integral::Lighting::new(fit.lighting(32));
+        for n in [Vec3::Z, -Vec3::Z, Vec3::X] {
+            let want = fit.shading(n);
+            let got = own.irradiance(n) / PI;
+            assert!(
+                ((got - want) / want).abs().max_element() < 0.02,
+                "{got} vs {want} at {n}"
+            );
+            let e = fit.lighting(32).lookup(n) * k;
+            assert!(
+                ((e - (a + b * n.z)) / (a + b * n.z)).abs().max_element() < 0.05,
+                "{e} at {n}"
             );
         }
         // A plain least-squares fit would be pulled up by the highlights.

@@ -1476,11 +1476,19 @@ mod tests {
             Vec3::splat(2.0),
             TabulatedNdf::ggx(0.1),
         )];
-        let obs = observations(&lighting, &mats[0], 2000, 13);
+        let mut obs = observations(&lighting, &mats[0], 2000, 13);
         let mut start = truth.clone();
         let geo = CubeGeometry::new(n);
         for (v, d) in start.data.iter_mut().zip(&geo.direction) {
             *v *= 1.0 + 0.5 * d.y;
+        }
+        // As in the pipeline, the specular share is what remains after removing the diffuse
+        // part predicted by the start's (wrong) lighting.
+        let start_lighting = Lighting::new(start.clone());
+        for o in &mut obs {
+            let diffuse =
+                mats[0].rho_d * start_lighting.irradiance(o.normal_world) / std::f32::consts::PI;
+            o.specular_observed = (o.observed - diffuse).max(Vec3::ZERO);
         }
         let irradiance_error = |m: &CubeMap| -> f64 {
             let l = Lighting::new(m.clone());
@@ -1513,6 +1521,12 @@ mod tests {
         };
         let before = irradiance_error(&start);
         let joint = irradiance_error(&solve(true));
+        let alone = irradiance_error(&solve(false));
         assert!(joint < 0.25 * before, "joint {joint} vs start {before}");
+        // The diffuse operator is what repairs it: the specular-only fit does worse.
+        assert!(
+            joint < 0.5 * alone,
+            "joint {joint} vs specular only {alone}"
+        );
     }
 }

@@ -130,7 +130,8 @@ pub struct Params {
     /// the paper's minimum; see [`init::diffuse_correction`]). Our initial lighting has
     /// over 10% of its texels at exactly zero, so the minimum removes nothing and broad
     /// specular lobes carry the diffuse reflection from then on; 0.3 removes it. Used only
-    /// where the initialisation starts from `rho_d = 0` (`diffuse_init` off or failed).
+    /// where the initialisation starts from `rho_d = 0` (`diffuse_init` off, or no point
+    /// has observations to fit).
     pub diffuse_correction_quantile: f32,
     /// Observations per point the refinement uses at most (evenly thinned).
     pub refine_observations: usize,
@@ -554,6 +555,16 @@ impl<'a> Solver<'a> {
             })
             .collect();
         let e0 = init::back_project(n0, &bp);
+        // The Lambertian fit's albedos in the initial lighting's units: carried onto its
+        // irradiance, or, where it has none to carry them onto (nothing specular left in
+        // the traces: a diffuse-only object), the lighting is the one the shading implies.
+        let (e0, diffuse_scale) = match &diffuse {
+            Some(d) => match d.scale_to(&e0) {
+                Some(k) => (e0, Some(k)),
+                None => (d.lighting(n0), Some(Vec3::ONE)),
+            },
+            None => (e0, None),
+        };
         let init_secs = t0.elapsed().as_secs_f64();
         let mut ck = Checkpoint {
             format: CHECKPOINT_FORMAT.into(),
@@ -571,8 +582,6 @@ impl<'a> Solver<'a> {
             },
             converged: false,
         };
-        // The Lambertian fit's albedos in the initial lighting's units.
-        let diffuse_scale = diffuse.as_ref().and_then(|d| d.scale_to(&e0));
         if let (Some(d), Some(k)) = (&diffuse, diffuse_scale) {
             for (p, ps) in ck.points.iter_mut().enumerate() {
                 if ps.seen {
