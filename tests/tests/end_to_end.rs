@@ -14,25 +14,43 @@ use afm_core::relight::Relightable;
 use afm_core::synth::{MaterialLayout, MaterialParams, Perturbations, RotationPlan, SynthScene};
 use glam::Vec3;
 
-fn small_capture() -> (
+type Capture = (
     Mesh,
     SurfacePoints,
     TraceSet,
     Vec<afm_core::brdf::Microfacet>,
     Camera,
-) {
-    let mesh = Mesh::uv_sphere(1.0, 24, 48);
-    let camera = Camera::look_at_orthographic(Vec3::new(0.0, 0.0, 5.0), Vec3::ZERO, 64, 64, 2.3);
-    let scene = SynthScene {
-        mesh: mesh.clone(),
-        materials: MaterialLayout::Patchwork {
+);
+
+fn small_capture() -> Capture {
+    capture(
+        MaterialLayout::Patchwork {
             materials: MaterialParams::demo_four().to_vec(),
             cells: 2,
         },
+        64,
+        60,
+    )
+}
+
+/// A sphere of `materials` under the studio map, turning about two axes, seen by an
+/// orthographic camera of `image_px` pixels, 16x16 surface points.
+fn capture(materials: MaterialLayout, image_px: u32, frames: usize) -> Capture {
+    let mesh = Mesh::uv_sphere(1.0, 24, 48);
+    let camera = Camera::look_at_orthographic(
+        Vec3::new(0.0, 0.0, 5.0),
+        Vec3::ZERO,
+        image_px,
+        image_px,
+        2.3,
+    );
+    let scene = SynthScene {
+        mesh: mesh.clone(),
+        materials,
         environment: Procedural::Studio.to_cubemap(32),
         camera,
         plan: RotationPlan::Axes(2),
-        frames: 60,
+        frames,
         centre_world: Vec3::ZERO,
         shading_points: (16, 16),
         samples_per_axis: 1,
@@ -133,9 +151,25 @@ fn reconstruction_lowers_the_objective_and_resumes_to_the_same_result() {
         "diffuse patch {diffuse_share} vs metal patch {metal_share}"
     );
 
-    // Relit under an environment the capture did not use, at poses it did not contain:
-    // the scale-invariant relative RMSE of `afm eval`, truth against result.
-    let truth_maps = afm_core::synth::truth_maps(&points, &truth);
+    let err = relit_error(mesh, &points, &truth, maps, &traces, camera);
+    eprintln!("relit error under room: {err:.4}");
+    // A regression bound on what this tiny patchwork reaches (16x16 points, 60 frames, two
+    // iterations, 4 pixels per point, so neighbouring materials bleed into each other's
+    // traces); the homogeneous test below holds the 10%.
+    assert!(err < RELIT_ERROR_BOUND, "relit error {err}");
+}
+
+/// Relit under an environment the capture did not use (the room), at poses it did not
+/// contain: the scale-invariant relative RMSE of `afm eval`, truth against result.
+fn relit_error(
+    mesh: Mesh,
+    points: &SurfacePoints,
+    truth: &[afm_core::brdf::Microfacet],
+    maps: &afm_core::result::MaterialMaps,
+    traces: &TraceSet,
+    camera: Camera,
+) -> f64 {
+    let truth_maps = afm_core::synth::truth_maps(points, truth);
     let truth_model = Relightable::from_maps(mesh.clone(), &truth_maps).unwrap();
     let result_model = Relightable::from_maps(mesh, maps).unwrap();
     let lighting = Lighting::new(Procedural::RoomWindows.to_cubemap(32));
@@ -146,14 +180,39 @@ fn reconstruction_lowers_the_objective_and_resumes_to_the_same_result() {
             .map(|p| m.render(&lighting, &Prefiltered, &camera, *p, 1).unwrap())
             .collect()
     };
-    let err = image_error(&render(&truth_model), &render(&result_model))
+    image_error(&render(&truth_model), &render(&result_model))
         .unwrap()
         .unwrap()
-        .error;
-    eprintln!("relit error under room: {err:.4}");
-    // A regression bound on what this tiny capture reaches (16x16 points, 60 frames, two
-    // iterations); the 10% is measured on larger captures with `afm eval`.
-    assert!(err < RELIT_ERROR_BOUND, "relit error {err}");
+        .error
+}
+
+/// The small end-to-end figure: a glossy sphere (Beckmann 0.15, specular to
+/// diffuse luminance ratio about 2.6) reconstructed with the default parameters must relight
+/// within 10% under an environment and at poses the capture did not contain.
+#[test]
+fn a_glossy_sphere_relights_within_ten_percent() {
+    let material = MaterialParams {
+        rho_d: Vec3::new(0.4, 0.3, 0.2),
+        rho_s: Vec3::splat(0.8),
+        family: afm_core::synth::NdfFamily::Beckmann,
+        roughness: 0.15,
+    };
+    let (mesh, points, traces, truth, camera) =
+        capture(MaterialLayout::Homogeneous(material), 128, 72);
+    let params = Params {
+        iterations: 3,
+        ..Params::default()
+    };
+    let solver = Solver::new(&traces, params, &NoProgress);
+    let mut ck = solver.initialise().unwrap();
+    let mut edges = CubeMap::new(8);
+    while ck.iteration < solver.params.iterations && !ck.converged {
+        edges = solver.iterate(&mut ck).unwrap();
+    }
+    let result = solver.finish(ck, edges);
+    let err = relit_error(mesh, &points, &truth, &result.maps, &traces, camera);
+    eprintln!("glossy sphere: relit error under room {err:.4}");
+    assert!(err < 0.10, "relit error {err}");
 }
 
 /// What the small end-to-end capture must stay below.
@@ -174,4 +233,27 @@ fn a_capture_without_motion_is_refused_with_a_reason() {
     );
     let err = afm_core::recon::check_solvable(&few, &Params::default()).unwrap_err();
     assert!(err.to_string().contains("3 frames"), "{err}");
+}
+
+#[test]
+fn the_monotone_guard_restores_exactly_the_materials_that_fit_worse() {
+    // Spoil half the points' specular albedos after the initialisation (a hundred times
+    // too bright, far worse than any start): under the same lighting the guard must
+    // restore exactly those and leave the untouched half alone.
+    let (_mesh, _points, traces, _truth, _camera) = small_capture();
+    let solver = Solver::new(&traces, params(), &NoProgress);
+    let mut ck = solver.initialise().unwrap();
+    let before = ck.points.clone();
+    let mut spoiled = 0;
+    for (p, ps) in ck.points.iter_mut().enumerate() {
+        let lobe = ps.rho_s.iter().sum::<f32>() > 0.1;
+        if p % 2 == 0 && ps.seen && ps.crossed_edge && lobe {
+            ps.rho_s = ps.rho_s.map(|v| v * 100.0);
+            spoiled += 1;
+        }
+    }
+    assert!(spoiled > 20, "only {spoiled} points to spoil");
+    let kept = solver.keep_better_points(&mut ck, &before);
+    assert_eq!(kept, spoiled);
+    assert_eq!(ck.points, before);
 }

@@ -40,6 +40,10 @@ pub struct MaterialsArgs {
     /// The truth result folder.
     #[arg(long)]
     pub truth: PathBuf,
+    /// Also write every texel's truth and result values here (CSV), to find where the
+    /// errors are.
+    #[arg(long)]
+    pub texels_csv: Option<PathBuf>,
 }
 
 /// Arguments of `afm validate oracle`.
@@ -80,6 +84,13 @@ pub fn run(a: ValidateArgs) -> anyhow::Result<()> {
             oracle::push_material_errors(&mut rows, "result", &truth, &result);
             for r in &rows {
                 println!("{:<42} {:>12.5}", r.metric, r.value);
+            }
+            if let Some(path) = &m.texels_csv {
+                let csv = oracle::texel_table_csv(&truth, &result)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", m.result.display()))?;
+                afm_core::io::atomic_write(path, csv.as_bytes())
+                    .with_context(|| format!("writing {}", path.display()))?;
+                println!("wrote {}", path.display());
             }
             Ok(())
         }

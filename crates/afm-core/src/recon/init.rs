@@ -414,13 +414,15 @@ pub struct MirrorSample {
 }
 
 /// Relative specular albedos (geometric mean 1 over connected points) from crossings
-/// of mirror paths. Returns `(albedo per point, number of pair equations)`.
+/// of mirror paths, with `prior_pairs` pseudo-pairs pulling each point towards the common
+/// level. Returns `(albedo per point, number of pair equations)`.
 pub fn relative_specular_albedo(
     n_points: usize,
     samples: &[MirrorSample],
     grid_n: usize,
     max_angle_rad: f32,
     max_per_cell: usize,
+    prior_pairs: f32,
 ) -> (Vec<f32>, usize) {
     let grid = CubeMap::new(grid_n);
     let mut cells: Vec<Vec<u32>> = vec![Vec::new(); grid.len()];
@@ -456,6 +458,11 @@ pub fn relative_specular_albedo(
         adj[a as usize].push((b, d));
         adj[b as usize].push((a, -d));
     }
+    // Gauss-Seidel on the log ratios, with a weak prior (`prior_pairs` pseudo-pairs) that
+    // pulls every point towards the common level: a point joined to the rest only through
+    // a chain of one or two partners (a pole of a sparse capture) otherwise inherits the
+    // chain's errors, which reached 10^4 times the median on a 16x16-point, 60-frame
+    // patchwork sphere. Points with many pairs are barely moved by it.
     let mut x = vec![0.0f32; n_points];
     for _ in 0..200 {
         for p in 0..n_points {
@@ -463,7 +470,7 @@ pub fn relative_specular_albedo(
                 continue;
             }
             let s: f32 = adj[p].iter().map(|(q, d)| x[*q as usize] + d).sum();
-            x[p] = s / adj[p].len() as f32;
+            x[p] = s / (adj[p].len() as f32 + prior_pairs.max(0.0));
         }
     }
     let connected: Vec<f32> = (0..n_points)
@@ -682,6 +689,24 @@ mod tests {
         assert!(plain > 1.1 * mean_diffuse);
     }
 
+    /// Point `p`'s mirror path: a great circle (its own axis) sampled at 720 directions,
+    /// each observed as `rho * e(direction)`.
+    fn great_circle_samples(p: usize, rho: f32, e: &dyn Fn(Vec3) -> f32) -> Vec<MirrorSample> {
+        let axis = Vec3::new((p as f32 * 1.3).cos(), (p as f32 * 0.7).sin(), 0.4).normalize();
+        let (t1, t2) = crate::cubemap::tangent_frame(axis);
+        (0..720)
+            .map(|k| {
+                let a = k as f32 / 720.0 * std::f32::consts::TAU;
+                let d = (t1 * a.cos() + t2 * a.sin()).normalize();
+                MirrorSample {
+                    point: p as u32,
+                    direction: d,
+                    value: rho * e(d),
+                }
+            })
+            .collect()
+    }
+
     #[test]
     fn trace_intersection_ratios_recover_known_relative_albedos() {
         // Five points whose mirror paths are great circles through a shared lighting;
@@ -690,19 +715,9 @@ mod tests {
         let e = |d: Vec3| 1.0 + 0.5 * d.x + 0.3 * d.y * d.z + 0.8 * (d.z > 0.3) as u8 as f32;
         let mut samples = Vec::new();
         for (p, rho) in rho_true.iter().enumerate() {
-            let axis = Vec3::new((p as f32 * 1.3).cos(), (p as f32 * 0.7).sin(), 0.4).normalize();
-            let (t1, t2) = crate::cubemap::tangent_frame(axis);
-            for k in 0..720 {
-                let a = k as f32 / 720.0 * std::f32::consts::TAU;
-                let d = (t1 * a.cos() + t2 * a.sin()).normalize();
-                samples.push(MirrorSample {
-                    point: p as u32,
-                    direction: d,
-                    value: rho * e(d),
-                });
-            }
+            samples.extend(great_circle_samples(p, *rho, &e));
         }
-        let (rho, eqs) = relative_specular_albedo(5, &samples, 32, 0.02, 64);
+        let (rho, eqs) = relative_specular_albedo(5, &samples, 32, 0.02, 64, 2.0);
         assert!(eqs > 10, "{eqs} equations");
         // Compare up to the global scale: ratios to point 0.
         for p in 1..5 {
@@ -713,6 +728,36 @@ mod tests {
                 "point {p}: {got} vs {want}"
             );
         }
+    }
+
+    #[test]
+    fn a_point_joined_by_one_wild_pair_stays_near_the_common_level() {
+        // Four well-connected points of albedo 1 under a varying lighting, and a fifth
+        // whose only crossing (a handful of pairs with point 0's neighbouring samples) says
+        // 10^4: the prior pulls it at least ten times towards the others. The rest of those
+        // pairs' residual falls on point 0, so the others stay within 15% (without the
+        // prior they are exact and the fifth point takes the pairs' 10^4).
+        let e = |d: Vec3| 1.0 + 0.5 * d.x + 0.8 * (d.z > 0.3) as u8 as f32;
+        let mut samples = Vec::new();
+        for p in 0..4 {
+            samples.extend(great_circle_samples(p, 1.0, &e));
+        }
+        let d0 = samples[0].direction;
+        samples.push(MirrorSample {
+            point: 4,
+            direction: d0,
+            value: 1e4 * e(d0),
+        });
+        let (rho, _) = relative_specular_albedo(5, &samples, 32, 0.02, 64, 2.0);
+        for p in 1..4 {
+            assert!(
+                (rho[p] / rho[0] - 1.0).abs() < 0.15,
+                "point {p}: {}",
+                rho[p] / rho[0]
+            );
+        }
+        let wild = rho[4] / rho[0];
+        assert!(wild > 1.0 && wild < 1e3, "wild point at {wild}");
     }
 
     #[test]

@@ -135,6 +135,18 @@ pub struct Params {
     pub diffuse_correction_quantile: f32,
     /// Observations per point the refinement uses at most (evenly thinned).
     pub refine_observations: usize,
+    /// Spatial pooling of the refinement (not in the paper): each point's fit of
+    /// `Dbar = rho_s D` also takes its neighbours' observations (their own diffuse part
+    /// removed), weighted by this times the similarity of the two current lobes; 1 lends
+    /// the neighbours together as much weight as the point's own trace, 0 is off.
+    /// Neighbouring points mostly share a material, and one trace alone leaves a lobe's
+    /// tail poorly determined.
+    pub refine_pooling: f32,
+    /// Neighbours a point may pool with (nearest in object space).
+    pub refine_pool_neighbours: usize,
+    /// Width `sigma` of the lobe similarity `exp(-(d / sigma)^2)`, `d` the relative L2
+    /// difference of the two lobes ([`refine::lobe_similarity`]).
+    pub refine_pool_similarity: f32,
     /// Start from a Lambertian fit ([`init::fit_diffuse`]) instead of the paper's
     /// `rho_d = 0` (not in the paper): the first NDFs, the relative specular albedos and
     /// the initial lighting then come from the traces with that diffuse prediction
@@ -148,6 +160,11 @@ pub struct Params {
     pub diffuse_init: bool,
     /// Alternations of that fit.
     pub diffuse_init_rounds: usize,
+    /// Pseudo-pairs that pull each point's relative specular albedo (§4.4, Fig. 4b)
+    /// towards the common level ([`init::relative_specular_albedo`]; not in the paper): a
+    /// point joined to the rest through one chain of crossings otherwise inherits its
+    /// errors.
+    pub relative_albedo_prior_pairs: f32,
     /// The albedo fit keeps a specular term only where it lowers the diffuse-only
     /// residual by this fraction ([`albedo::fit_albedo_selected`]; 0, the default, always
     /// keeps it: at 0.3 the demo's relit error rose from 17.7% to 19.6% and the
@@ -167,6 +184,11 @@ pub struct Params {
     pub albedo_irls: usize,
     /// Points with fewer valid observations are invalid (never seen well enough).
     pub min_observations: usize,
+    /// Keep a point's previous material where the new NDF and albedos fit its trace worse
+    /// under the same lighting (not in the paper). The NDF stage works in the gradient
+    /// domain on a sharpened lighting, so it does not minimise eq. 5 itself; without this
+    /// guard the alternation can raise the objective and oscillate.
+    pub monotone_materials: bool,
 }
 
 impl Default for Params {
@@ -198,13 +220,18 @@ impl Default for Params {
             refine_sharpened: true,
             diffuse_correction_quantile: 0.3,
             refine_observations: 160,
+            refine_pooling: 1.0,
+            refine_pool_neighbours: 8,
+            refine_pool_similarity: 0.3,
             diffuse_init: true,
             diffuse_init_rounds: 8,
+            relative_albedo_prior_pairs: 2.0,
             specular_min_gain: 0.0,
             low_frequency_lighting: false,
             low_frequency_rows: 30000,
             albedo_irls: 4,
             min_observations: 8,
+            monotone_materials: true,
         }
     }
 }
@@ -252,6 +279,10 @@ pub struct IterationStats {
     pub seconds_ndf: f64,
     pub seconds_albedo: f64,
     pub seconds_lighting: f64,
+    /// Points whose previous material was kept because the new one fitted worse
+    /// ([`Params::monotone_materials`]).
+    #[serde(default)]
+    pub points_kept: usize,
 }
 
 /// The per-point unknowns.
@@ -533,7 +564,14 @@ impl<'a> Solver<'a> {
                 out
             })
             .collect();
-        let (rel, _eqs) = init::relative_specular_albedo(np, &samples, 32, 0.03, 48);
+        let (rel, _eqs) = init::relative_specular_albedo(
+            np,
+            &samples,
+            32,
+            0.03,
+            48,
+            self.params.relative_albedo_prior_pairs,
+        );
         for (p, r) in points.iter_mut().zip(&rel) {
             p.rho_s = [*r; 3];
         }
@@ -599,8 +637,28 @@ impl<'a> Solver<'a> {
             init::diffuse_correction(&env, self.params.diffuse_correction_quantile)
         };
         self.set_lighting(&mut ck, env);
+        let mut objective = self.objective(&ck);
+        // The Lambertian albedos were carried onto the initial lighting's irradiance; the
+        // solve can change that irradiance a great deal (the back-projection's scale is
+        // only as good as the relative specular albedos), so carry them onto the solved
+        // lighting too, where that fits the traces better.
+        if let (Some(d), Some(_)) = (&diffuse, diffuse_scale) {
+            if let Some(k) = d.scale_to(&Self::lighting_map(&ck)) {
+                let kept = ck.points.clone();
+                for (p, ps) in ck.points.iter_mut().enumerate() {
+                    if ps.seen {
+                        ps.rho_d = (d.rho_d[p] / k).to_array();
+                    }
+                }
+                let rescaled = self.objective(&ck);
+                if rescaled < objective {
+                    objective = rescaled;
+                } else {
+                    ck.points = kept;
+                }
+            }
+        }
         ck.seconds.lighting += t1.elapsed().as_secs_f64();
-        let objective = self.objective(&ck);
         ck.history.push(IterationStats {
             iteration: 0,
             objective,
@@ -1046,8 +1104,40 @@ impl<'a> Solver<'a> {
         self.progress
             .stage("NDF refinement", ck.points.len() as u64);
         let cap = self.params.refine_observations.max(8);
-        let out: Vec<Option<refine::Refined>> = ck
-            .points
+        let observations = |p: usize, cap: usize| -> Vec<refine::RefineObservation> {
+            let frames: Vec<usize> = (0..tr.n_frames())
+                .filter(|&f| tr.valid[tr.index(p, f)])
+                .collect();
+            let stride = frames.len().div_ceil(cap).max(1);
+            frames
+                .iter()
+                .step_by(stride)
+                .map(|&f| {
+                    let n = tr.normal_world(p, f);
+                    refine::RefineObservation {
+                        normal_world: n,
+                        view_world: tr.view_world(p, f),
+                        observed: init::lum(tr.radiance[tr.index(p, f)]),
+                        diffuse_trace: luminance(env.irradiance(n)) / std::f32::consts::PI,
+                    }
+                })
+                .collect()
+        };
+        let pooling = self.params.refine_pooling;
+        let k = self.params.refine_pool_neighbours;
+        let (nbrs, profiles) = if pooling > 0.0 && k > 0 {
+            let profiles: Vec<[f32; 24]> = ck
+                .points
+                .iter()
+                .map(|ps| refine::lobe_profile(&ps.ndf(), luminance(Vec3::from_array(ps.rho_s))))
+                .collect();
+            (refine::neighbours(&tr.points, k, 2.5), profiles)
+        } else {
+            (vec![Vec::new(); ck.points.len()], Vec::new())
+        };
+        let pool_cap = (cap / k.max(1)).max(8);
+        let points = &ck.points;
+        let out: Vec<Option<refine::Refined>> = points
             .par_iter()
             .enumerate()
             .map(|(p, ps)| {
@@ -1055,28 +1145,37 @@ impl<'a> Solver<'a> {
                 if !(ps.seen && ps.crossed_edge) {
                     return None;
                 }
-                let frames: Vec<usize> = (0..tr.n_frames())
-                    .filter(|&f| tr.valid[tr.index(p, f)])
-                    .collect();
-                let stride = frames.len().div_ceil(cap).max(1);
-                let obs: Vec<refine::RefineObservation> = frames
-                    .iter()
-                    .step_by(stride)
-                    .map(|&f| {
-                        let n = tr.normal_world(p, f);
-                        refine::RefineObservation {
-                            normal_world: n,
-                            view_world: tr.view_world(p, f),
-                            observed: init::lum(tr.radiance[tr.index(p, f)]),
-                            diffuse_trace: luminance(env.irradiance(n)) / std::f32::consts::PI,
-                        }
-                    })
-                    .collect();
+                let obs = observations(p, cap);
+                let mut pooled = Vec::new();
+                for &q in &nbrs[p] {
+                    let q = q as usize;
+                    let nq = &points[q];
+                    if !(nq.seen && nq.crossed_edge) {
+                        continue;
+                    }
+                    let w = refine::lobe_similarity(
+                        &profiles[p],
+                        &profiles[q],
+                        self.params.refine_pool_similarity,
+                    );
+                    if w < 0.05 {
+                        continue;
+                    }
+                    let oq = observations(q, pool_cap);
+                    let rd = luminance(Vec3::from_array(nq.rho_d));
+                    let weight = pooling * w * obs.len() as f32 / (oq.len().max(1) * k) as f32;
+                    pooled.extend(oq.iter().map(|o| refine::PooledObservation {
+                        normal_world: o.normal_world,
+                        view_world: o.view_world,
+                        specular_observed: o.observed - rd * o.diffuse_trace,
+                        weight,
+                    }));
+                }
                 let ndf = ps.ndf();
                 let shadow = ShadowTable::from_ndf(&ndf);
                 // Resolve the core of the current estimate.
                 let core = ndf.half_max_rad();
-                refine::refine_point(&obs, &light, ps.lambda_rad, core, &shadow)
+                refine::refine_point_pooled(&obs, &pooled, &light, ps.lambda_rad, core, &shadow)
             })
             .collect();
         for (ps, r) in ck.points.iter_mut().zip(out) {
@@ -1131,6 +1230,49 @@ impl<'a> Solver<'a> {
         }
     }
 
+    /// Restores each point's material from `before` where it fitted the point's trace
+    /// better than the new one under the current lighting (squared RGB residual over all
+    /// valid frames, shadowing from each NDF). Returns how many points were restored.
+    pub fn keep_better_points(&self, ck: &mut Checkpoint, before: &[PointState]) -> usize {
+        let tr = self.traces;
+        let env = Lighting::new(Self::lighting_map(ck));
+        let residual = |p: usize, ps: &PointState| -> f64 {
+            let m = Self::material(ps, true);
+            (0..tr.n_frames())
+                .filter(|&f| tr.valid[tr.index(p, f)])
+                .map(|f| {
+                    let l =
+                        Prefiltered::eval_one(&env, &m, tr.normal_world(p, f), tr.view_world(p, f));
+                    (tr.radiance[tr.index(p, f)] - l).length_squared() as f64
+                })
+                .sum()
+        };
+        let keep: Vec<bool> = ck
+            .points
+            .par_iter()
+            .zip(before.par_iter())
+            .enumerate()
+            .map(|(p, (new, old))| {
+                new.seen
+                    && old.seen
+                    && old.crossed_edge
+                    && (new.ndf != old.ndf || new.rho_d != old.rho_d || new.rho_s != old.rho_s)
+                    && residual(p, old) < residual(p, new)
+            })
+            .collect();
+        let mut kept = 0;
+        for ((ps, old), k) in ck.points.iter_mut().zip(before).zip(keep) {
+            if k {
+                ps.ndf = old.ndf;
+                ps.lambda_rad = old.lambda_rad;
+                ps.rho_d = old.rho_d;
+                ps.rho_s = old.rho_s;
+                kept += 1;
+            }
+        }
+        kept
+    }
+
     /// One NDF / albedo / lighting iteration; returns the edge map it detected.
     pub fn iterate(&self, ck: &mut Checkpoint) -> crate::Result<CubeMap> {
         let it = ck.iteration + 1;
@@ -1140,6 +1282,7 @@ impl<'a> Solver<'a> {
             ..Default::default()
         };
         let t = Instant::now();
+        let before = self.params.monotone_materials.then(|| ck.points.clone());
         let (edges, enhanced) = self.ndf_stage(ck, &mut stats);
         if self.params.refine {
             let tr = Instant::now();
@@ -1154,6 +1297,9 @@ impl<'a> Solver<'a> {
         stats.seconds_ndf = t.elapsed().as_secs_f64();
         let t = Instant::now();
         self.albedo_stage(ck);
+        if let Some(before) = before {
+            stats.points_kept = self.keep_better_points(ck, &before);
+        }
         stats.seconds_albedo = t.elapsed().as_secs_f64();
         let t = Instant::now();
         let start = Self::lighting_map(ck);
@@ -1209,11 +1355,12 @@ impl<'a> Solver<'a> {
             ck.converged = true;
         }
         self.progress.message(&format!(
-            "iteration {it}: objective {:.5} (change {:.2}%), {} points crossed {} edge texels, NDF {:.1}s albedo {:.1}s lighting {:.1}s",
+            "iteration {it}: objective {:.5} (change {:.2}%), {} points crossed {} edge texels, {} kept their material, NDF {:.1}s albedo {:.1}s lighting {:.1}s",
             stats.objective,
             100.0 * stats.relative_change,
             stats.points_with_edges,
             stats.edge_texels,
+            stats.points_kept,
             stats.seconds_ndf,
             stats.seconds_albedo,
             stats.seconds_lighting

@@ -88,6 +88,41 @@ pub fn material_groups(truth: &MaterialMaps, result: Option<&MaterialMaps>) -> V
     groups
 }
 
+/// Every texel's truth and result values as CSV (one row per texel: validity, the
+/// luminances of both albedos and the NDFs' 95%-energy angles in radians), to find where
+/// a result's errors are. The two maps must have the same layout.
+pub fn texel_table_csv(truth: &MaterialMaps, result: &MaterialMaps) -> Result<String, String> {
+    if truth.layout != result.layout {
+        return Err(format!(
+            "the result's points {:?} differ from the truth's {:?}",
+            result.layout, truth.layout
+        ));
+    }
+    let lum = |c: [f32; 3]| 0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2];
+    let angle = |m: &MaterialMaps, t: usize| {
+        crate::relight::point_ndf(m, t)
+            .map(|n| n.energy_angle_rad(0.95))
+            .unwrap_or(f32::NAN)
+    };
+    let mut out = String::from(
+        "texel,truth_valid,result_valid,truth_rho_d,result_rho_d,truth_rho_s,result_rho_s,truth_ndf95_rad,result_ndf95_rad\n",
+    );
+    for t in 0..truth.len() {
+        out.push_str(&format!(
+            "{t},{},{},{},{},{},{},{},{}\n",
+            truth.valid[t] as u8,
+            result.valid[t] as u8,
+            lum(truth.diffuse_albedo[t]),
+            lum(result.diffuse_albedo[t]),
+            lum(truth.specular_albedo[t]),
+            lum(result.specular_albedo[t]),
+            angle(truth, t),
+            angle(result, t),
+        ));
+    }
+    Ok(out)
+}
+
 /// Errors of result maps against the truth, overall and per distinct truth material.
 pub fn push_material_errors(
     rows: &mut Vec<OracleRow>,

@@ -151,26 +151,62 @@ pub fn refine_point(
     core_rad: f32,
     shadow: &ShadowTable,
 ) -> Option<Refined> {
+    refine_point_pooled(obs, &[], light, lambda_rad, core_rad, shadow)
+}
+
+/// A neighbour's observation lent to a point's fit: its luminance with the neighbour's
+/// own diffuse reflection removed, so that it informs only `Dbar`, and its weight.
+#[derive(Clone, Copy, Debug)]
+pub struct PooledObservation {
+    pub normal_world: Vec3,
+    pub view_world: Vec3,
+    /// Observed luminance minus the neighbour's current diffuse prediction.
+    pub specular_observed: f32,
+    pub weight: f32,
+}
+
+/// [`refine_point`] with neighbours' observations added to the least-squares fit of
+/// `Dbar` (they do not inform the point's diffuse albedo).
+pub fn refine_point_pooled(
+    obs: &[RefineObservation],
+    pooled: &[PooledObservation],
+    light: &RefineLighting,
+    lambda_rad: f32,
+    core_rad: f32,
+    shadow: &ShadowTable,
+) -> Option<Refined> {
     const NV: usize = NDF_SAMPLES + 1;
     let mut eq = NormalEquations::new(NV);
-    let mut row = [0.0f64; NV];
-    for o in obs {
-        let a = design(
-            light,
-            o.normal_world,
-            o.view_world,
-            lambda_rad,
-            core_rad,
-            shadow,
-        );
-        row[0] = o.diffuse_trace as f64;
-        // u-columns: Dbar_k = sum_{j >= k} u_j, so column j of u is sum_{k <= j} a_k.
+    // One row: the diffuse column, then the u-columns (Dbar_k = sum_{j >= k} u_j, so
+    // column j of u is sum_{k <= j} a_k).
+    let mut add = |n: Vec3, wo: Vec3, diffuse: f32, observed: f32, weight: f32| {
+        let a = design(light, n, wo, lambda_rad, core_rad, shadow);
+        let mut row = [0.0f64; NV];
+        row[0] = diffuse as f64;
         let mut acc = 0.0f64;
         for j in 0..NDF_SAMPLES {
             acc += a[j];
             row[1 + j] = acc;
         }
-        eq.add_row(&row, o.observed as f64, 1.0);
+        eq.add_row(&row, observed as f64, weight as f64);
+    };
+    for o in pooled {
+        add(
+            o.normal_world,
+            o.view_world,
+            0.0,
+            o.specular_observed,
+            o.weight,
+        );
+    }
+    for o in obs {
+        add(
+            o.normal_world,
+            o.view_world,
+            o.diffuse_trace,
+            o.observed,
+            1.0,
+        );
     }
     if obs.len() < 4 {
         return None;
@@ -198,6 +234,116 @@ pub fn refine_point(
     })
 }
 
+/// Up to `k` nearest other points of each point (object space, a uniform grid), within
+/// `radius_factor` times the median nearest-neighbour distance and with normals less than
+/// 60 degrees apart (so the two sides of a thin part are not neighbours).
+pub fn neighbours(
+    points: &crate::points::SurfacePoints,
+    k: usize,
+    radius_factor: f32,
+) -> Vec<Vec<u32>> {
+    use rayon::prelude::*;
+    let pos = &points.position_object;
+    let n = pos.len();
+    if n < 2 || k == 0 {
+        return vec![Vec::new(); n];
+    }
+    let (mut lo, mut hi) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
+    for p in pos {
+        lo = lo.min(*p);
+        hi = hi.max(*p);
+    }
+    let extent = (hi - lo).max_element().max(1e-6);
+    // About two points per occupied cell on a surface: cells of the mean spacing.
+    let cell = (extent / (n as f32).sqrt()).max(extent * 1e-4);
+    let key = |p: Vec3| -> (i32, i32, i32) {
+        let c = (p - lo) / cell;
+        (c.x.floor() as i32, c.y.floor() as i32, c.z.floor() as i32)
+    };
+    let mut grid: std::collections::HashMap<(i32, i32, i32), Vec<u32>> = Default::default();
+    for (i, p) in pos.iter().enumerate() {
+        grid.entry(key(*p)).or_default().push(i as u32);
+    }
+    let search = |i: usize, reach: i32, max_d: f32| -> Vec<(f32, u32)> {
+        let (cx, cy, cz) = key(pos[i]);
+        let mut found = Vec::new();
+        for dz in -reach..=reach {
+            for dy in -reach..=reach {
+                for dx in -reach..=reach {
+                    if let Some(v) = grid.get(&(cx + dx, cy + dy, cz + dz)) {
+                        for &j in v {
+                            let d = pos[j as usize].distance(pos[i]);
+                            if j as usize != i
+                                && d <= max_d
+                                && points.normal_object[j as usize].dot(points.normal_object[i])
+                                    > 0.5
+                            {
+                                found.push((d, j));
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        found.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        found
+    };
+    let mut nearest: Vec<f32> = (0..n)
+        .into_par_iter()
+        .map(|i| {
+            search(i, 1, f32::INFINITY)
+                .first()
+                .map(|x| x.0)
+                .unwrap_or(f32::INFINITY)
+        })
+        .collect();
+    nearest.retain(|d| d.is_finite());
+    if nearest.is_empty() {
+        return vec![Vec::new(); n];
+    }
+    nearest.sort_by(|a, b| a.total_cmp(b));
+    let radius = nearest[nearest.len() / 2] * radius_factor;
+    let reach = (radius / cell).ceil() as i32;
+    (0..n)
+        .into_par_iter()
+        .map(|i| {
+            search(i, reach, radius)
+                .into_iter()
+                .take(k)
+                .map(|(_, j)| j)
+                .collect()
+        })
+        .collect()
+}
+
+/// `Dbar = rho_s D` of a point on a fixed grid of half-vector angles (0 to 0.8 rad), to
+/// compare neighbours' lobes.
+pub fn lobe_profile(ndf: &TabulatedNdf, rho_s_lum: f32) -> [f32; 24] {
+    let mut out = [0.0f32; 24];
+    for (i, o) in out.iter_mut().enumerate() {
+        *o = rho_s_lum * ndf.eval(i as f32 * 0.8 / 23.0);
+    }
+    out
+}
+
+/// Similarity of two lobe profiles in `[0, 1]`: `exp(-(d / sigma)^2)` of their relative
+/// L2 difference `d = |a - b| / (|a| + |b|)` (0 where either has no lobe).
+pub fn lobe_similarity(a: &[f32; 24], b: &[f32; 24], sigma: f32) -> f32 {
+    let na = a.iter().map(|x| x * x).sum::<f32>().sqrt();
+    let nb = b.iter().map(|x| x * x).sum::<f32>().sqrt();
+    if na <= 0.0 || nb <= 0.0 || sigma <= 0.0 {
+        return 0.0;
+    }
+    let d = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).powi(2))
+        .sum::<f32>()
+        .sqrt()
+        / (na + nb);
+    (-(d / sigma).powi(2)).exp()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -215,10 +361,31 @@ mod tests {
         let lambda = truth.lambda_rad;
         let brdf = Microfacet::new(Vec3::splat(0.3), Vec3::splat(6.0), truth);
         let light = RefineLighting::new(&env_map);
-        let wo = Vec3::Z;
         let n0 = Vec3::new(0.2, 0.3, 1.0).normalize();
+        let obs = turning_observations(&env, &brdf, n0, 240, 1);
+        let fit = refine_point(&obs, &light, lambda, truth.half_max_rad(), &brdf.shadow).unwrap();
+        let err = ndf_error(&fit.ndf.unwrap(), &truth);
+        assert!(err < 0.15, "NDF relative error {err}");
+        assert!(
+            (fit.rho_d_lum - 0.3).abs() < 0.03,
+            "rho_d {}",
+            fit.rho_d_lum
+        );
+        assert!((fit.rho_s_lum - 6.0).abs() < 0.6, "rho_s {}", fit.rho_s_lum);
+    }
+
+    /// Observations of a point with normal `n0` turning about two axes, with `brdf`
+    /// under `env` (brute-force reference), every `step`-th frame of `frames`.
+    fn turning_observations(
+        env: &Lighting,
+        brdf: &Microfacet,
+        n0: Vec3,
+        frames: usize,
+        step: usize,
+    ) -> Vec<RefineObservation> {
+        let wo = Vec3::Z;
         let mut obs = Vec::new();
-        for t in 0..240 {
+        for t in (0..frames).step_by(step) {
             let a = t as f32 * 0.05;
             let rot = glam::Mat3::from_axis_angle(Vec3::X, a.sin() * 1.2)
                 * glam::Mat3::from_axis_angle(Vec3::Y, a * 0.7);
@@ -229,26 +396,112 @@ mod tests {
             obs.push(RefineObservation {
                 normal_world: n,
                 view_world: wo,
-                observed: luminance(BruteForce::eval_one(&env, &brdf, n, wo)),
+                observed: luminance(BruteForce::eval_one(env, brdf, n, wo)),
                 diffuse_trace: luminance(env.irradiance(n)) / std::f32::consts::PI,
             });
         }
-        let fit = refine_point(&obs, &light, lambda, truth.half_max_rad(), &brdf.shadow).unwrap();
-        let got = fit.ndf.unwrap();
+        obs
+    }
+
+    fn ndf_error(got: &TabulatedNdf, truth: &TabulatedNdf) -> f64 {
         let (mut num, mut den) = (0.0f64, 0.0f64);
         for i in 0..200 {
-            let t = (i as f32 + 0.5) / 200.0 * lambda;
+            let t = (i as f32 + 0.5) / 200.0 * truth.lambda_rad;
             let w = (t.sin() * t.cos()) as f64;
             num += w * ((got.eval(t) - truth.eval(t)) as f64).powi(2);
             den += w * (truth.eval(t) as f64).powi(2);
         }
-        let err = (num / den).sqrt();
-        assert!(err < 0.15, "NDF relative error {err}");
+        (num / den).sqrt()
+    }
+
+    #[test]
+    fn neighbours_lend_their_lobe_observations_without_their_diffuse_albedo() {
+        // A point seen in only 12 frames; four neighbours of the same lobe but other
+        // diffuse albedos, seen in 240. Pooled with their diffuse part removed, the fit
+        // must recover the lobe and still the point's own diffuse albedo.
+        let env_map = Procedural::Studio.to_cubemap(64);
+        let env = Lighting::new(env_map.clone());
+        let truth = TabulatedNdf::ggx(0.12);
+        let light = RefineLighting::new(&env_map);
+        let own = Microfacet::new(Vec3::splat(0.3), Vec3::splat(6.0), truth);
+        let n0 = Vec3::new(0.2, 0.3, 1.0).normalize();
+        let obs = turning_observations(&env, &own, n0, 240, 20);
+        let mut pooled = Vec::new();
+        for (i, rho_d) in [0.05f32, 0.2, 0.5, 0.8].into_iter().enumerate() {
+            let brdf = Microfacet::new(Vec3::splat(rho_d), Vec3::splat(6.0), truth);
+            let n = (n0 + 0.05 * Vec3::new(i as f32 - 1.5, 0.5 - (i % 2) as f32, 0.0)).normalize();
+            for o in turning_observations(&env, &brdf, n, 240, 1) {
+                pooled.push(PooledObservation {
+                    normal_world: o.normal_world,
+                    view_world: o.view_world,
+                    specular_observed: o.observed - rho_d * o.diffuse_trace,
+                    weight: 0.1,
+                });
+            }
+        }
+        let shadow = own.shadow;
+        let core = truth.half_max_rad();
+        let alone = refine_point(&obs, &light, truth.lambda_rad, core, &shadow).unwrap();
+        let with =
+            refine_point_pooled(&obs, &pooled, &light, truth.lambda_rad, core, &shadow).unwrap();
+        let e_alone = alone.ndf.map(|n| ndf_error(&n, &truth)).unwrap_or(1.0);
+        let e_with = ndf_error(&with.ndf.unwrap(), &truth);
+        assert!(e_with < 0.15, "pooled NDF error {e_with}");
+        assert!(e_with < e_alone, "pooled {e_with} vs alone {e_alone}");
         assert!(
-            (fit.rho_d_lum - 0.3).abs() < 0.03,
+            (with.rho_d_lum - 0.3).abs() < 0.03,
             "rho_d {}",
-            fit.rho_d_lum
+            with.rho_d_lum
         );
-        assert!((fit.rho_s_lum - 6.0).abs() < 0.6, "rho_s {}", fit.rho_s_lum);
+        assert!(
+            (with.rho_s_lum - 6.0).abs() < 0.6,
+            "rho_s {}",
+            with.rho_s_lum
+        );
+    }
+
+    #[test]
+    fn neighbours_are_the_nearest_points_on_the_same_side() {
+        // Two parallel 6x6 grids of unit spacing, 0.2 apart, facing away from each other:
+        // an interior point's 8 neighbours are the ring around it on its own sheet.
+        let mut position_object = Vec::new();
+        let mut normal_object = Vec::new();
+        for side in [0.0f32, 0.2] {
+            for j in 0..6 {
+                for i in 0..6 {
+                    position_object.push(Vec3::new(i as f32, j as f32, side));
+                    normal_object.push(if side == 0.0 { -Vec3::Z } else { Vec3::Z });
+                }
+            }
+        }
+        let n = position_object.len();
+        let points = crate::points::SurfacePoints {
+            layout: crate::points::PointLayout::Vertices { count: n as u32 },
+            position_object,
+            normal_object,
+            uv: vec![glam::Vec2::ZERO; n],
+            map_index: (0..n as u32).collect(),
+        };
+        let nb = neighbours(&points, 8, 2.5);
+        let p = 2 * 6 + 2;
+        let mut got = nb[p].clone();
+        got.sort_unstable();
+        let want: Vec<u32> = [7, 8, 9, 13, 15, 19, 20, 21].to_vec();
+        assert_eq!(got, want);
+        assert!(nb
+            .iter()
+            .enumerate()
+            .all(|(i, v)| v.iter().all(|&j| (j as usize / 36) == i / 36)));
+    }
+
+    #[test]
+    fn lobe_similarity_is_one_for_equal_lobes_and_falls_with_their_difference() {
+        let a = lobe_profile(&TabulatedNdf::ggx(0.1), 2.0);
+        let b = lobe_profile(&TabulatedNdf::ggx(0.1), 4.0);
+        assert!((lobe_similarity(&a, &a, 0.3) - 1.0).abs() < 1e-6);
+        // |a - 2a| / (|a| + |2a|) = 1/3.
+        let want = (-(1.0f32 / 3.0 / 0.3).powi(2)).exp();
+        assert!((lobe_similarity(&a, &b, 0.3) - want).abs() < 1e-4);
+        assert_eq!(lobe_similarity(&a, &[0.0; 24], 0.3), 0.0);
     }
 }
