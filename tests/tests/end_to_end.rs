@@ -237,23 +237,34 @@ fn a_capture_without_motion_is_refused_with_a_reason() {
 
 #[test]
 fn the_monotone_guard_restores_exactly_the_materials_that_fit_worse() {
-    // Spoil half the points' specular albedos after the initialisation (a hundred times
-    // too bright, far worse than any start): under the same lighting the guard must
-    // restore exactly those and leave the untouched half alone.
+    // After the initialisation, spoil the even points' new specular albedos and the odd
+    // points' previous ones (a hundred times too bright, far worse than any start): under
+    // the same lighting the guard must restore exactly the even points and keep the odd
+    // points' new materials, so that every point ends with its unspoiled material.
     let (_mesh, _points, traces, _truth, _camera) = small_capture();
     let solver = Solver::new(&traces, params(), &NoProgress);
     let mut ck = solver.initialise().unwrap();
-    let before = ck.points.clone();
-    let mut spoiled = 0;
-    for (p, ps) in ck.points.iter_mut().enumerate() {
-        let lobe = ps.rho_s.iter().sum::<f32>() > 0.1;
-        if p % 2 == 0 && ps.seen && ps.crossed_edge && lobe {
-            ps.rho_s = ps.rho_s.map(|v| v * 100.0);
-            spoiled += 1;
+    let start = ck.points.clone();
+    let mut before = ck.points.clone();
+    let (mut spoiled_new, mut spoiled_old) = (0, 0);
+    for (p, (new, old)) in ck.points.iter_mut().zip(before.iter_mut()).enumerate() {
+        let lobe = new.rho_s.iter().sum::<f32>() > 0.1;
+        if !(new.seen && new.crossed_edge && lobe) {
+            continue;
+        }
+        if p % 2 == 0 {
+            new.rho_s = new.rho_s.map(|v| v * 100.0);
+            spoiled_new += 1;
+        } else {
+            old.rho_s = old.rho_s.map(|v| v * 100.0);
+            spoiled_old += 1;
         }
     }
-    assert!(spoiled > 20, "only {spoiled} points to spoil");
+    assert!(
+        spoiled_new > 20 && spoiled_old > 20,
+        "{spoiled_new} and {spoiled_old} spoiled"
+    );
     let kept = solver.keep_better_points(&mut ck, &before);
-    assert_eq!(kept, spoiled);
-    assert_eq!(ck.points, before);
+    assert_eq!(kept, spoiled_new);
+    assert_eq!(ck.points, start);
 }

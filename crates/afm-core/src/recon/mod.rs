@@ -899,7 +899,6 @@ impl<'a> Solver<'a> {
     /// Eq. 5 as mean squared residual over mean squared observation, on an evenly spaced
     /// subset of at most 1,500 valid points.
     pub fn objective(&self, ck: &Checkpoint) -> f64 {
-        let tr = self.traces;
         let env = Lighting::new(Self::lighting_map(ck));
         let valid: Vec<usize> = (0..ck.points.len())
             .filter(|&p| ck.points[p].seen)
@@ -909,19 +908,7 @@ impl<'a> Solver<'a> {
             .par_iter()
             .step_by(stride)
             .map(|&p| {
-                let m = Self::material(&ck.points[p], ck.iteration > 0);
-                let (mut r2, mut i2) = (0.0f64, 0.0f64);
-                for f in 0..tr.n_frames() {
-                    let i = tr.index(p, f);
-                    if !tr.valid[i] {
-                        continue;
-                    }
-                    let l =
-                        Prefiltered::eval_one(&env, &m, tr.normal_world(p, f), tr.view_world(p, f));
-                    r2 += (tr.radiance[i] - l).length_squared() as f64;
-                    i2 += tr.radiance[i].length_squared() as f64;
-                }
-                (r2, i2)
+                self.point_residual(&env, p, &Self::material(&ck.points[p], ck.iteration > 0))
             })
             .collect();
         let (r2, i2) = sums.iter().fold((0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
@@ -930,6 +917,23 @@ impl<'a> Solver<'a> {
         } else {
             0.0
         }
+    }
+
+    /// Point `p`'s squared RGB residual and squared observation, summed over its valid
+    /// frames, with material `m` under `env` (one point's share of eq. 5).
+    fn point_residual(&self, env: &Lighting, p: usize, m: &Microfacet) -> (f64, f64) {
+        let tr = self.traces;
+        let (mut r2, mut i2) = (0.0f64, 0.0f64);
+        for f in 0..tr.n_frames() {
+            let i = tr.index(p, f);
+            if !tr.valid[i] {
+                continue;
+            }
+            let l = Prefiltered::eval_one(env, m, tr.normal_world(p, f), tr.view_world(p, f));
+            r2 += (tr.radiance[i] - l).length_squared() as f64;
+            i2 += tr.radiance[i].length_squared() as f64;
+        }
+        (r2, i2)
     }
 
     /// §4.1 for every point: edges of the current lighting, then the NNLS solves. Returns
@@ -1234,19 +1238,9 @@ impl<'a> Solver<'a> {
     /// better than the new one under the current lighting (squared RGB residual over all
     /// valid frames, shadowing from each NDF). Returns how many points were restored.
     pub fn keep_better_points(&self, ck: &mut Checkpoint, before: &[PointState]) -> usize {
-        let tr = self.traces;
         let env = Lighting::new(Self::lighting_map(ck));
-        let residual = |p: usize, ps: &PointState| -> f64 {
-            let m = Self::material(ps, true);
-            (0..tr.n_frames())
-                .filter(|&f| tr.valid[tr.index(p, f)])
-                .map(|f| {
-                    let l =
-                        Prefiltered::eval_one(&env, &m, tr.normal_world(p, f), tr.view_world(p, f));
-                    (tr.radiance[tr.index(p, f)] - l).length_squared() as f64
-                })
-                .sum()
-        };
+        let residual =
+            |p: usize, ps: &PointState| self.point_residual(&env, p, &Self::material(ps, true)).0;
         let keep: Vec<bool> = ck
             .points
             .par_iter()
