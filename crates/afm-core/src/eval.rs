@@ -137,8 +137,14 @@ pub const NDF_GRID: usize = 64;
 /// Mean relative L2 error of the normalised NDFs over the points valid in both whose truth
 /// has a specular lobe (`rho_s` not zero; elsewhere the NDF means nothing): each pair is
 /// sampled at `NDF_GRID` angles over `[0, max(lambda_t, lambda_r)]` and scored
-/// `sqrt(sum (D_t - D_r)^2 / sum D_t^2)`. A result point whose NDF is unusable scores 1.
-/// `None` when no point qualifies.
+/// `sqrt(int (D_t - D_r)^2 dw / int D_t^2 dw)`, the L2 norm on the hemisphere of half
+/// vectors (`dw = sin(theta) dtheta dphi`, trapezoidal in `theta`). A result point whose
+/// NDF is unusable scores 1. `None` when no point qualifies.
+///
+/// The solid-angle measure matters for sharp lobes: weighting `theta` uniformly, the few
+/// microsteradians under a GGX 0.02 peak, which no trace constrains, dominated the score
+/// (the refinement started from the true Gaussian 0.06 NDF under the true lighting moved
+/// the 95% angle by 6% and scored 103%).
 pub fn ndf_error(truth: &MaterialMaps, result: &MaterialMaps) -> Result<Option<f64>> {
     check_layouts(truth, result)?;
     let mut sum = 0.0f64;
@@ -158,8 +164,14 @@ pub fn ndf_error(truth: &MaterialMaps, result: &MaterialMaps) -> Result<Option<f
                 for k in 0..NDF_GRID {
                     let theta = lim * k as f32 / (NDF_GRID - 1) as f32;
                     let (a, b) = (dt.eval(theta) as f64, dr.eval(theta) as f64);
-                    num += (a - b).powi(2);
-                    den += a * a;
+                    let end = if k == 0 || k == NDF_GRID - 1 {
+                        0.5
+                    } else {
+                        1.0
+                    };
+                    let w = end * (theta as f64).sin();
+                    num += w * (a - b).powi(2);
+                    den += w * a * a;
                 }
                 if den > 0.0 {
                     (num / den).sqrt()
@@ -255,6 +267,27 @@ mod tests {
         b.ndf[0] = other.samples;
         b.ndf_lambda_rad[0] = other.lambda_rad;
         assert!(ndf_error(&a, &b).unwrap().unwrap() > 0.1);
+    }
+
+    #[test]
+    fn ndf_error_is_the_hemisphere_l2_of_two_gaussian_lobes() {
+        // For narrow lobes D_i ~ exp(-theta^2 / 2 s_i^2) / (2 pi s_i^2) over the plane
+        // (theta dtheta dphi), the relative L2 error of D_2 against D_1 is
+        // sqrt(1 + s_1^2 / s_2^2 - 4 s_1^2 / (s_1^2 + s_2^2)): 0.1284 for s_2 = 1.1 s_1.
+        let layout = PointLayout::Vertices { count: 1 };
+        let lobe = |sigma: f32| {
+            let mut m = MaterialMaps::new(layout);
+            let ndf = crate::ndf::TabulatedNdf::gaussian(sigma);
+            m.valid[0] = true;
+            m.specular_albedo[0] = [1.0; 3];
+            m.ndf[0] = ndf.samples;
+            m.ndf_lambda_rad[0] = ndf.lambda_rad;
+            m
+        };
+        let r: f64 = 1.0 / 1.21;
+        let expected = (1.0 + r - 4.0 * r / (1.0 + r)).sqrt();
+        let got = ndf_error(&lobe(0.06), &lobe(0.066)).unwrap().unwrap();
+        assert!((got - expected).abs() < 0.012, "{got} vs {expected}");
     }
 
     #[test]

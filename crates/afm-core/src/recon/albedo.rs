@@ -21,8 +21,36 @@ pub struct AlbedoObservation {
 /// under Gaussian noise).
 const HUBER_K: f32 = 1.345;
 
+/// A prior on the split between the two albedos (not in the paper): per channel the
+/// expected specular fraction `f = rho_s / (rho_d + rho_s)` (from the point's neighbours)
+/// and a dimensionless strength.
+///
+/// On a sphere seen by an orthographic camera both the diffuse and the specular shading
+/// are functions of the world normal alone, so where the lobe is broad and the lighting
+/// smooth the two traces are nearly collinear and eq. 15 alone splits a point's energy
+/// between them at random (on a diffuse-only patchwork `rho_s / rho_d` spread from 0 to
+/// 76 across points, and the diffuse albedo error followed it). The prior penalises the
+/// split's deviation from `f` in the fit's column-normalised coordinates, where the data's
+/// curvature along the ill-determined direction is `1 - |r|` (`r`: the correlation of the
+/// two traces): it decides only what the data leaves undetermined, and a strength of
+/// 0.01 moves a well-conditioned fit (|r| < 0.8) by a few percent at most.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SplitPrior {
+    pub specular_fraction: Vec3,
+    pub strength: f32,
+}
+
 /// Fits `(rho_d, rho_s)` per channel; also returns the weighted RMS residual per channel.
 pub fn fit_albedo(obs: &[AlbedoObservation], irls_iterations: usize) -> (Vec3, Vec3, Vec3) {
+    fit_albedo_prior(obs, irls_iterations, None)
+}
+
+/// [`fit_albedo`] with an optional [`SplitPrior`].
+pub fn fit_albedo_prior(
+    obs: &[AlbedoObservation],
+    irls_iterations: usize,
+    prior: Option<SplitPrior>,
+) -> (Vec3, Vec3, Vec3) {
     let mut rho_d = Vec3::ZERO;
     let mut rho_s = Vec3::ZERO;
     let mut rms = Vec3::ZERO;
@@ -31,6 +59,12 @@ pub fn fit_albedo(obs: &[AlbedoObservation], irls_iterations: usize) -> (Vec3, V
             obs.iter()
                 .map(|o| (o.observed[c], o.diffuse_trace[c], o.specular_trace[c])),
             irls_iterations,
+            prior.map(|p| {
+                (
+                    p.specular_fraction[c].clamp(0.0, 1.0) as f64,
+                    p.strength as f64,
+                )
+            }),
         );
         rho_d[c] = d;
         rho_s[c] = s;
@@ -47,8 +81,9 @@ pub fn fit_albedo_selected(
     obs: &[AlbedoObservation],
     irls_iterations: usize,
     min_gain: f32,
+    prior: Option<SplitPrior>,
 ) -> (Vec3, Vec3, Vec3, bool) {
-    let (d, s, rms) = fit_albedo(obs, irls_iterations);
+    let (d, s, rms) = fit_albedo_prior(obs, irls_iterations, prior);
     if min_gain <= 0.0 || s == Vec3::ZERO {
         return (d, s, rms, s != Vec3::ZERO);
     }
@@ -81,6 +116,7 @@ pub fn fit_albedo_selected(
 fn fit_channel(
     obs: impl Iterator<Item = (f32, f32, f32)> + Clone,
     iterations: usize,
+    prior: Option<(f64, f64)>,
 ) -> (f32, f32, f32) {
     let data: Vec<(f64, f64, f64)> = obs
         .map(|(t, a, b)| (t as f64, a as f64, b as f64))
@@ -91,7 +127,7 @@ fn fit_channel(
     let mut w = vec![1.0f64; data.len()];
     let mut sol = (0.0f64, 0.0f64);
     for it in 0..=iterations {
-        sol = nnls2(&data, &w);
+        sol = nnls2(&data, &w, prior);
         if it == iterations {
             break;
         }
@@ -129,7 +165,9 @@ fn fit_channel(
 
 /// Weighted NNLS in two variables: the unconstrained solution if both are non-negative,
 /// else the better of the two single-variable fits (the KKT cases of the 2D problem).
-fn nnls2(data: &[(f64, f64, f64)], w: &[f64]) -> (f64, f64) {
+/// `prior = (f, beta)` adds `beta (u x + v y)^2`, which vanishes where
+/// `y / (x + y) = f` and is scaled to the columns' norms (see [`SplitPrior`]).
+fn nnls2(data: &[(f64, f64, f64)], w: &[f64], prior: Option<(f64, f64)>) -> (f64, f64) {
     let (mut aa, mut ab, mut bb, mut at, mut bt) = (0.0, 0.0, 0.0, 0.0, 0.0);
     for ((t, a, b), wi) in data.iter().zip(w) {
         aa += wi * a * a;
@@ -137,6 +175,20 @@ fn nnls2(data: &[(f64, f64, f64)], w: &[f64]) -> (f64, f64) {
         bb += wi * b * b;
         at += wi * a * t;
         bt += wi * b * t;
+    }
+    // The penalty's row (u, v) and weight: in column-normalised coordinates
+    // (x sqrt(aa), y sqrt(bb)) the prior direction is (cos th, sin th) and the penalty
+    // the squared component orthogonal to it, with curvature beta.
+    let (mut u, mut v, mut mu) = (0.0, 0.0, 0.0);
+    if let Some((f, beta)) = prior {
+        if beta > 0.0 && aa > 0.0 && bb > 0.0 {
+            let (sa, sb) = (aa.sqrt(), bb.sqrt());
+            let th = (f * sb).atan2((1.0 - f) * sa);
+            (u, v, mu) = (-th.sin() * sa, th.cos() * sb, beta);
+            aa += mu * u * u;
+            ab += mu * u * v;
+            bb += mu * v * v;
+        }
     }
     let det = aa * bb - ab * ab;
     if det > 1e-12 * (aa * bb).max(1e-300) {
@@ -150,7 +202,8 @@ fn nnls2(data: &[(f64, f64, f64)], w: &[f64]) -> (f64, f64) {
         data.iter()
             .zip(w)
             .map(|((t, a, b), wi)| wi * (t - x * a - y * b).powi(2))
-            .sum()
+            .sum::<f64>()
+            + mu * (u * x + v * y).powi(2)
     };
     let xd = if aa > 0.0 { (at / aa).max(0.0) } else { 0.0 };
     let ys = if bb > 0.0 { (bt / bb).max(0.0) } else { 0.0 };
@@ -185,13 +238,77 @@ mod tests {
                 })
                 .collect()
         };
-        let (d, s, _, kept) = fit_albedo_selected(&mk(0.0, &mut rng), 4, 0.3);
+        let (d, s, _, kept) = fit_albedo_selected(&mk(0.0, &mut rng), 4, 0.3, None);
         assert!(!kept && s == Vec3::ZERO, "kept {kept} rho_s {s}");
         assert!((d.x - 0.4).abs() < 0.01, "rho_d {d}");
-        let (d, s, _, kept) = fit_albedo_selected(&mk(2.0, &mut rng), 4, 0.3);
+        let (d, s, _, kept) = fit_albedo_selected(&mk(2.0, &mut rng), 4, 0.3, None);
         assert!(kept, "a real highlight must keep its lobe");
         assert!(
             (s.x - 2.0).abs() < 0.2 && (d.x - 0.4).abs() < 0.05,
+            "rho_d {d} rho_s {s}"
+        );
+    }
+
+    #[test]
+    fn split_prior_decides_only_what_the_data_leaves_open() {
+        // A broad lobe under smooth lighting: the specular trace is the diffuse one up to
+        // 0.1% noise, and the noise of the diffuse truth's observations happens to follow
+        // it, so eq. 15 alone hands all the energy to the lobe.
+        let mut rng = crate::synth::Rng::new(11);
+        let collinear: Vec<AlbedoObservation> = (0..300)
+            .map(|i| {
+                let x = i as f32 / 300.0;
+                let diffuse = 0.5 + 0.4 * (5.0 * x).sin();
+                let noise = 1.0 + 0.001 * rng.normal();
+                AlbedoObservation {
+                    observed: Vec3::splat(0.4 * diffuse * noise),
+                    diffuse_trace: Vec3::splat(diffuse),
+                    specular_trace: Vec3::splat(2.0 * diffuse * noise),
+                }
+            })
+            .collect();
+        let (d, s, _) = fit_albedo_prior(&collinear, 4, None);
+        assert!(
+            d.x < 0.01 && (s.x - 0.2).abs() < 0.01,
+            "rho_d {d} rho_s {s}"
+        );
+        let diffuse_prior = SplitPrior {
+            specular_fraction: Vec3::ZERO,
+            strength: 0.01,
+        };
+        let (d, s, _) = fit_albedo_prior(&collinear, 4, Some(diffuse_prior));
+        assert!(
+            (d.x - 0.4).abs() < 0.008 && s.x < 0.004,
+            "rho_d {d} rho_s {s}"
+        );
+        // The prior's split is followed where the data cannot tell: half the energy each.
+        let half = SplitPrior {
+            specular_fraction: Vec3::splat(0.5),
+            strength: 0.01,
+        };
+        let (d, s, _) = fit_albedo_prior(&collinear, 4, Some(half));
+        let energy = d.x + 2.0 * s.x;
+        assert!((energy - 0.4).abs() < 0.008, "energy {energy}");
+        assert!(
+            (s.x / (d.x + s.x) - 0.5).abs() < 0.05,
+            "rho_d {d} rho_s {s}"
+        );
+        // A real highlight is kept against a prior that says there is none.
+        let highlight: Vec<AlbedoObservation> = (0..300)
+            .map(|i| {
+                let x = i as f32 / 300.0;
+                let diffuse = 0.5 + 0.4 * (5.0 * x).sin();
+                let spec = (-(x - 0.4).powi(2) / 0.004).exp();
+                AlbedoObservation {
+                    observed: Vec3::splat(0.4 * diffuse + 1.5 * spec),
+                    diffuse_trace: Vec3::splat(diffuse),
+                    specular_trace: Vec3::splat(spec),
+                }
+            })
+            .collect();
+        let (d, s, _) = fit_albedo_prior(&highlight, 4, Some(diffuse_prior));
+        assert!(
+            (s.x - 1.5).abs() < 0.075 && (d.x - 0.4).abs() < 0.02,
             "rho_d {d} rho_s {s}"
         );
     }

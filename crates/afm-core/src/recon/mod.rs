@@ -147,6 +147,15 @@ pub struct Params {
     /// Width `sigma` of the lobe similarity `exp(-(d / sigma)^2)`, `d` the relative L2
     /// difference of the two lobes ([`refine::lobe_similarity`]).
     pub refine_pool_similarity: f32,
+    /// Weight of a second-difference prior on the refined NDF ([`refine::refine_point_pooled`];
+    /// not in the paper), relative to the data's mean diagonal. The monotone NNLS alone
+    /// returns a staircase where noise or model error leave the shape between the hat
+    /// samples open. Off by default: given the true lighting, on a Gaussian 0.06 sphere
+    /// under a step edge (384 px), 0.1 lowers the NDF error from 29% to 15% and the relit
+    /// error from 4.2% to 2.6%, but in the whole pipeline it gained nothing measurable
+    /// (the demo 13.7% -> 15.6%, the Beckmann 0.15 sphere 2.5% -> 2.4%, the diffuse-only
+    /// patchwork 4.9% -> 4.8%).
+    pub refine_smoothness: f32,
     /// Start from a Lambertian fit ([`init::fit_diffuse`]) instead of the paper's
     /// `rho_d = 0` (not in the paper): the first NDFs, the relative specular albedos and
     /// the initial lighting then come from the traces with that diffuse prediction
@@ -170,6 +179,19 @@ pub struct Params {
     /// keeps it: at 0.3 the demo's relit error rose from 17.7% to 19.6% and the
     /// diffuse-only patchwork did not improve, so it is off until the lighting is better).
     pub specular_min_gain: f32,
+    /// Strength of the prior on each point's split between diffuse and specular albedo
+    /// ([`albedo::SplitPrior`]; not in the paper; 0 turns it off): the expected specular
+    /// fraction is the median over the point and its nearest neighbours of the previous
+    /// iteration's. It decides the split only where the two traces are nearly collinear
+    /// (broad lobes under smooth lighting), which eq. 15 leaves to chance. Measured (relit
+    /// error, 24x24 points, 4 iterations; 0 -> 0.1): the diffuse-only patchwork 7.9% -> 4.9%
+    /// (diffuse albedo 9.1% -> 5.4%; 1.8% away from the cells' edges), the demo 15.5% ->
+    /// 13.7%, a GGX 0.02 ratio-20 sphere 31.9% -> 28.8%, a Beckmann 0.15 sphere 2.8% ->
+    /// 2.5%; a 16x16-point one 3.1% -> 3.6%. Stronger priors cost the patchworks (at 1.0
+    /// with 24 neighbours the demo rose to 19.5%).
+    pub albedo_split_prior: f32,
+    /// Nearest neighbours (object space, normals within 60 degrees) of that median.
+    pub albedo_split_neighbours: usize,
     /// After each lighting solve, reshape the lighting by the order-2 spherical-harmonic
     /// factor that best explains the diffuse-dominated points' observations with the
     /// materials fixed ([`low_frequency`]; not in the paper). Off by default: measured at
@@ -223,10 +245,13 @@ impl Default for Params {
             refine_pooling: 1.0,
             refine_pool_neighbours: 8,
             refine_pool_similarity: 0.3,
+            refine_smoothness: 0.0,
             diffuse_init: true,
             diffuse_init_rounds: 8,
             relative_albedo_prior_pairs: 2.0,
             specular_min_gain: 0.0,
+            albedo_split_prior: 0.1,
+            albedo_split_neighbours: 8,
             low_frequency_lighting: false,
             low_frequency_rows: 30000,
             albedo_irls: 4,
@@ -1179,7 +1204,15 @@ impl<'a> Solver<'a> {
                 let shadow = ShadowTable::from_ndf(&ndf);
                 // Resolve the core of the current estimate.
                 let core = ndf.half_max_rad();
-                refine::refine_point_pooled(&obs, &pooled, &light, ps.lambda_rad, core, &shadow)
+                refine::refine_point_pooled(
+                    &obs,
+                    &pooled,
+                    &light,
+                    ps.lambda_rad,
+                    core,
+                    &shadow,
+                    self.params.refine_smoothness,
+                )
             })
             .collect();
         for (ps, r) in ck.points.iter_mut().zip(out) {
@@ -1199,6 +1232,7 @@ impl<'a> Solver<'a> {
             .stage("albedo (eq. 15)", ck.points.len() as u64);
         let irls = self.params.albedo_irls;
         let shadow = ck.iteration > 0 || !ck.history.is_empty();
+        let priors = self.split_priors(ck);
         let out: Vec<Option<(Vec3, Vec3)>> = ck
             .points
             .par_iter()
@@ -1221,8 +1255,12 @@ impl<'a> Solver<'a> {
                         }
                     })
                     .collect();
-                let (d, s, _, _) =
-                    albedo::fit_albedo_selected(&obs, irls, self.params.specular_min_gain);
+                let (d, s, _, _) = albedo::fit_albedo_selected(
+                    &obs,
+                    irls,
+                    self.params.specular_min_gain,
+                    priors[p],
+                );
                 Some((d, s))
             })
             .collect();
@@ -1232,6 +1270,43 @@ impl<'a> Solver<'a> {
                 ps.rho_s = s.to_array();
             }
         }
+    }
+
+    /// Each point's [`albedo::SplitPrior`] from the current materials: per channel the
+    /// median specular fraction over the point and its neighbours that have an albedo.
+    fn split_priors(&self, ck: &Checkpoint) -> Vec<Option<albedo::SplitPrior>> {
+        let strength = self.params.albedo_split_prior;
+        let k = self.params.albedo_split_neighbours;
+        if strength <= 0.0 {
+            return vec![None; ck.points.len()];
+        }
+        let nbrs = refine::neighbours(&self.traces.points, k, 2.5);
+        let fraction = |ps: &PointState, c: usize| -> Option<f32> {
+            let (d, s) = (ps.rho_d[c], ps.rho_s[c]);
+            (ps.seen && d + s > 0.0 && (d + s).is_finite()).then(|| s / (d + s))
+        };
+        ck.points
+            .par_iter()
+            .enumerate()
+            .map(|(p, ps)| {
+                let mut f = Vec3::ZERO;
+                for c in 0..3 {
+                    let mut v: Vec<f32> = std::iter::once(ps)
+                        .chain(nbrs[p].iter().map(|&q| &ck.points[q as usize]))
+                        .filter_map(|q| fraction(q, c))
+                        .collect();
+                    if v.is_empty() {
+                        return None;
+                    }
+                    v.sort_by(|a, b| a.total_cmp(b));
+                    f[c] = v[v.len() / 2];
+                }
+                Some(albedo::SplitPrior {
+                    specular_fraction: f,
+                    strength,
+                })
+            })
+            .collect()
     }
 
     /// Restores each point's material from `before` where it fitted the point's trace

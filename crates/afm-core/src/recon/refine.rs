@@ -151,7 +151,7 @@ pub fn refine_point(
     core_rad: f32,
     shadow: &ShadowTable,
 ) -> Option<Refined> {
-    refine_point_pooled(obs, &[], light, lambda_rad, core_rad, shadow)
+    refine_point_pooled(obs, &[], light, lambda_rad, core_rad, shadow, 0.0)
 }
 
 /// A neighbour's observation lent to a point's fit: its luminance with the neighbour's
@@ -174,6 +174,7 @@ pub fn refine_point_pooled(
     lambda_rad: f32,
     core_rad: f32,
     shadow: &ShadowTable,
+    smoothness: f32,
 ) -> Option<Refined> {
     const NV: usize = NDF_SAMPLES + 1;
     let mut eq = NormalEquations::new(NV);
@@ -210,6 +211,19 @@ pub fn refine_point_pooled(
     }
     if obs.len() < 4 {
         return None;
+    }
+    // The smoothness prior: rows on the second differences of Dbar, which are the first
+    // differences of u (`Dbar_{k-1} - 2 Dbar_k + Dbar_{k+1} = u_{k-1} - u_k`), weighted
+    // relative to the mean diagonal of the u-block of the data's normal equations.
+    if smoothness > 0.0 {
+        let mean_diag = (1..NV).map(|i| eq.ata[i * NV + i]).sum::<f64>() / NDF_SAMPLES as f64;
+        let w = smoothness as f64 * mean_diag;
+        for k in 1..NDF_SAMPLES - 1 {
+            let mut row = [0.0f64; NV];
+            row[k] = 1.0;
+            row[1 + k] = -1.0;
+            eq.add_row(&row, 0.0, w);
+        }
     }
     // A tiny ridge keeps the normal equations definite where a hat gets no texel.
     for i in 0..NV {
@@ -374,6 +388,51 @@ mod tests {
         assert!((fit.rho_s_lum - 6.0).abs() < 0.6, "rho_s {}", fit.rho_s_lum);
     }
 
+    #[test]
+    fn smoothness_prior_recovers_a_gaussian_lobe_from_one_step_edge() {
+        // The paper's Fig. 9 setting: a Gaussian 0.06 NDF seen crossing a single step edge
+        // of contrast 4 (brute-force observations, 60 frames, 2% noise). The monotone
+        // NNLS alone fits the noise with a staircase; the second-difference prior must
+        // give the lobe back within 12%, and better than the fit alone.
+        let env_map = Procedural::StepEdge {
+            contrast: 4.0,
+            normal: Vec3::new(0.3, 0.9, 0.2).normalize(),
+        }
+        .to_cubemap(64);
+        let env = Lighting::new(env_map.clone());
+        let truth = TabulatedNdf::gaussian(0.06);
+        let brdf = Microfacet::new(Vec3::splat(0.2), Vec3::splat(4.0), truth);
+        let light = RefineLighting::new(&env_map);
+        let n0 = Vec3::new(0.2, 0.3, 1.0).normalize();
+        let mut obs = turning_observations(&env, &brdf, n0, 120, 2);
+        // 2% noise (of the brightest observation), as a camera and the bleeding of
+        // neighbouring pixels give.
+        let peak = obs.iter().map(|o| o.observed).fold(0.0f32, f32::max);
+        let mut rng = crate::synth::Rng::new(3);
+        for o in &mut obs {
+            o.observed += 0.02 * peak * rng.normal();
+        }
+        let fit = |smoothness: f32| {
+            let core = truth.half_max_rad();
+            let f = refine_point_pooled(
+                &obs,
+                &[],
+                &light,
+                truth.lambda_rad,
+                core,
+                &brdf.shadow,
+                smoothness,
+            );
+            ndf_error(&f.unwrap().ndf.unwrap(), &truth)
+        };
+        let (rough, smooth) = (fit(0.0), fit(0.1));
+        eprintln!("NDF error: alone {rough:.4}, with the prior {smooth:.4}");
+        assert!(
+            smooth < 0.12 && smooth < rough,
+            "NDF error {smooth} (alone {rough})"
+        );
+    }
+
     /// Observations of a point with normal `n0` turning about two axes, with `brdf`
     /// under `env` (brute-force reference), every `step`-th frame of `frames`.
     fn turning_observations(
@@ -442,8 +501,8 @@ mod tests {
         let shadow = own.shadow;
         let core = truth.half_max_rad();
         let alone = refine_point(&obs, &light, truth.lambda_rad, core, &shadow).unwrap();
-        let with =
-            refine_point_pooled(&obs, &pooled, &light, truth.lambda_rad, core, &shadow).unwrap();
+        let with = refine_point_pooled(&obs, &pooled, &light, truth.lambda_rad, core, &shadow, 0.0)
+            .unwrap();
         let e_alone = alone.ndf.map(|n| ndf_error(&n, &truth)).unwrap_or(1.0);
         let e_with = ndf_error(&with.ndf.unwrap(), &truth);
         assert!(e_with < 0.15, "pooled NDF error {e_with}");
