@@ -443,6 +443,9 @@ pub struct Solver<'a> {
     pub params: Params,
     progress: &'a dyn Progress,
     delta: edges::DeltaRotations,
+    /// Each point's nearest neighbours, nearest first, as many as the pooled refinement
+    /// or the split prior asks for (the points do not move, so found once).
+    neighbours: std::sync::OnceLock<Vec<Vec<u32>>>,
 }
 
 impl<'a> Solver<'a> {
@@ -455,7 +458,20 @@ impl<'a> Solver<'a> {
             params,
             progress,
             delta,
+            neighbours: std::sync::OnceLock::new(),
         }
+    }
+
+    /// [`refine::neighbours`] of every point, nearest first: enough for both the pooled
+    /// refinement and the split prior, each of which takes its own prefix.
+    fn neighbours(&self) -> &[Vec<u32>] {
+        self.neighbours.get_or_init(|| {
+            let k = self
+                .params
+                .refine_pool_neighbours
+                .max(self.params.albedo_split_neighbours);
+            refine::neighbours(&self.traces.points, k, 2.5)
+        })
     }
 
     /// The BRDF of a point's state (shadowing from its NDF when `shadow`).
@@ -1154,15 +1170,16 @@ impl<'a> Solver<'a> {
         };
         let pooling = self.params.refine_pooling;
         let k = self.params.refine_pool_neighbours;
-        let (nbrs, profiles) = if pooling > 0.0 && k > 0 {
-            let profiles: Vec<[f32; 24]> = ck
+        let pool = pooling > 0.0 && k > 0;
+        let (nbrs, profiles): (&[Vec<u32>], Vec<[f32; 24]>) = if pool {
+            let profiles = ck
                 .points
                 .iter()
                 .map(|ps| refine::lobe_profile(&ps.ndf(), luminance(Vec3::from_array(ps.rho_s))))
                 .collect();
-            (refine::neighbours(&tr.points, k, 2.5), profiles)
+            (self.neighbours(), profiles)
         } else {
-            (vec![Vec::new(); ck.points.len()], Vec::new())
+            (&[], Vec::new())
         };
         let pool_cap = (cap / k.max(1)).max(8);
         let points = &ck.points;
@@ -1176,7 +1193,7 @@ impl<'a> Solver<'a> {
                 }
                 let obs = observations(p, cap);
                 let mut pooled = Vec::new();
-                for &q in &nbrs[p] {
+                for &q in nbrs.get(p).into_iter().flatten().take(k) {
                     let q = q as usize;
                     let nq = &points[q];
                     if !(nq.seen && nq.crossed_edge) {
@@ -1280,7 +1297,7 @@ impl<'a> Solver<'a> {
         if strength <= 0.0 {
             return vec![None; ck.points.len()];
         }
-        let nbrs = refine::neighbours(&self.traces.points, k, 2.5);
+        let nbrs = self.neighbours();
         let fraction = |ps: &PointState, c: usize| -> Option<f32> {
             let (d, s) = (ps.rho_d[c], ps.rho_s[c]);
             (ps.seen && d + s > 0.0 && (d + s).is_finite()).then(|| s / (d + s))
@@ -1292,7 +1309,7 @@ impl<'a> Solver<'a> {
                 let mut f = Vec3::ZERO;
                 for c in 0..3 {
                     let mut v: Vec<f32> = std::iter::once(ps)
-                        .chain(nbrs[p].iter().map(|&q| &ck.points[q as usize]))
+                        .chain(nbrs[p].iter().take(k).map(|&q| &ck.points[q as usize]))
                         .filter_map(|q| fraction(q, c))
                         .collect();
                     if v.is_empty() {
