@@ -186,19 +186,23 @@ fn relit_error(
         .error
 }
 
-/// The small end-to-end figure: a glossy sphere (Beckmann 0.15, specular to
-/// diffuse luminance ratio about 2.6) reconstructed with the default parameters must relight
-/// within 10% under an environment and at poses the capture did not contain.
-#[test]
-fn a_glossy_sphere_relights_within_ten_percent() {
+/// The glossy sphere of the end-to-end figure: Beckmann 0.15, 128 px, 72 frames.
+fn glossy_capture() -> Capture {
     let material = MaterialParams {
         rho_d: Vec3::new(0.4, 0.3, 0.2),
         rho_s: Vec3::splat(0.8),
         family: afm_core::synth::NdfFamily::Beckmann,
         roughness: 0.15,
     };
-    let (mesh, points, traces, truth, camera) =
-        capture(MaterialLayout::Homogeneous(material), 128, 72);
+    capture(MaterialLayout::Homogeneous(material), 128, 72)
+}
+
+/// The small end-to-end figure: a glossy sphere (Beckmann 0.15, specular to
+/// diffuse luminance ratio about 2.6) reconstructed with the default parameters must relight
+/// within 10% under an environment and at poses the capture did not contain.
+#[test]
+fn a_glossy_sphere_relights_within_ten_percent() {
+    let (mesh, points, traces, truth, camera) = glossy_capture();
     let params = Params {
         iterations: 3,
         ..Params::default()
@@ -212,6 +216,56 @@ fn a_glossy_sphere_relights_within_ten_percent() {
     let result = solver.finish(ck, edges);
     let err = relit_error(mesh, &points, &truth, &result.maps, &traces, camera);
     eprintln!("glossy sphere: relit error under room {err:.4}");
+    assert!(err < 0.10, "relit error {err}");
+}
+
+/// Coarse to fine over the points: the same glossy sphere with the alternation run on at
+/// most 64 of its 256 points and every point then fitted once under that lighting must
+/// relight within the same 10%, and every point must get a material of its own.
+#[test]
+fn a_glossy_sphere_solved_on_a_quarter_of_its_points_densifies_within_ten_percent() {
+    let (mesh, points, traces, truth, camera) = glossy_capture();
+    let params = Params {
+        iterations: 3,
+        solve_points: 64,
+        ..Params::default()
+    };
+    let subset = afm_core::recon::densify::solve_subset(&traces.points, params.solve_points);
+    assert!(
+        subset.len() <= 64 && subset.len() >= 32,
+        "{} solved",
+        subset.len()
+    );
+    let coarse = traces.subset(&subset);
+    let solver = Solver::new(&coarse, params.clone(), &NoProgress);
+    let mut ck = solver.initialise().unwrap();
+    let mut edges = CubeMap::new(8);
+    while ck.iteration < solver.params.iterations && !ck.converged {
+        edges = solver.iterate(&mut ck).unwrap();
+    }
+    let full = Solver::new(&traces, params, &NoProgress);
+    let result = full.densify(&ck, &subset, edges);
+    assert_eq!(result.checkpoint.points.len(), points.len());
+    let valid = result.maps.valid.iter().filter(|v| **v).count();
+    assert!(valid as f32 > 0.8 * points.len() as f32, "{valid} valid");
+    // The points outside the subset got albedos of their own: on this homogeneous sphere
+    // their diffuse albedos agree with the solved points' (the median over each set).
+    let median = |idx: &mut dyn Iterator<Item = usize>| -> f32 {
+        let mut v: Vec<f32> = idx
+            .filter(|&p| result.checkpoint.points[p].seen)
+            .map(|p| Vec3::from_array(result.checkpoint.points[p].rho_d).element_sum())
+            .collect();
+        v.sort_by(|a, b| a.total_cmp(b));
+        v[v.len() / 2]
+    };
+    let solved = median(&mut subset.iter().cloned());
+    let others = median(&mut (0..points.len()).filter(|p| subset.binary_search(p).is_err()));
+    assert!(
+        (others / solved - 1.0).abs() < 0.1,
+        "diffuse albedo (sum of channels) {solved} solved, {others} densified"
+    );
+    let err = relit_error(mesh, &points, &truth, &result.maps, &traces, camera);
+    eprintln!("glossy sphere, 64 points solved: relit error under room {err:.4}");
     assert!(err < 0.10, "relit error {err}");
 }
 

@@ -49,21 +49,26 @@ fn capture() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
         let cap = Path::new(env!("CARGO_TARGET_TMPDIR")).join("cli-capture");
-        let mut args = vec![
-            "synth",
-            "--out",
-            s(&cap),
-            "--force",
-            "--material",
-            "patchwork",
-            "--cells",
-            "2",
-        ];
-        args.extend_from_slice(TINY);
-        let stdout = ok(&args);
-        assert!(stdout.contains("seconds:"), "{stdout}");
+        synth_patchwork(&cap, TINY);
         cap
     })
+}
+
+/// `afm synth` of a two-cell patchwork sphere into `cap` with the size options `size`.
+fn synth_patchwork(cap: &Path, size: &[&str]) {
+    let mut args = vec![
+        "synth",
+        "--out",
+        s(cap),
+        "--force",
+        "--material",
+        "patchwork",
+        "--cells",
+        "2",
+    ];
+    args.extend_from_slice(size);
+    let stdout = ok(&args);
+    assert!(stdout.contains("seconds:"), "{stdout}");
 }
 
 fn read_json(p: &Path) -> Value {
@@ -946,4 +951,80 @@ fn oracle_refuses_an_unknown_experiment_before_reading_anything() {
         err.contains("albedo, ndf, refine, lighting, alternate, init"),
         "{err}"
     );
+}
+
+/// `afm reconstruct` on more points than `solve_points`: the alternation runs on a subset,
+/// every point gets a material, the summary names the densifying stage, and a `--resume`
+/// after the last checkpoint (a run killed while densifying) writes the same maps.
+#[test]
+fn reconstruct_densifies_a_subset_and_resumes_to_the_same_maps() {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("cli-densify");
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let params = dir.join("params.json");
+    std::fs::write(
+        &params,
+        r#"{"solve_points": 150, "lighting_points": 150, "lighting_rows": 1500}"#,
+    )
+    .unwrap();
+    // The shared capture's 12 frames see no point 8 times: a capture of its own.
+    let cap = dir.join("capture");
+    synth_patchwork(
+        &cap,
+        &[
+            "--points", "24x24", "--width", "48", "--height", "48", "--frames", "48", "--env-n",
+            "16",
+        ],
+    );
+    let out = dir.join("result");
+    let run = |extra: &[&str]| -> String {
+        let mut args = vec![
+            "reconstruct",
+            s(&cap),
+            "--out",
+            s(&out),
+            "--points",
+            "24x24",
+            "--iterations",
+            "1",
+            "--params",
+            s(&params),
+        ];
+        args.extend_from_slice(extra);
+        let o = afm(&args);
+        let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
+        assert!(o.status.success(), "afm {args:?} failed:\n{stderr}");
+        stderr
+    };
+    let first = run(&[]);
+    assert!(
+        first.contains("of the 576 points (solve_points)") && first.contains("densifying"),
+        "{first}"
+    );
+    let result = read_json(&out.join("result.json"));
+    assert_eq!(result["params"]["solve_points"], 150);
+    let maps = result["maps"].as_object().unwrap().clone();
+    let read = |v: &Value| std::fs::read(out.join(v.as_str().unwrap())).unwrap();
+    let before: Vec<Vec<u8>> = maps.values().filter(|v| v.is_string()).map(read).collect();
+    assert!(!before.is_empty());
+    let second = run(&["--resume"]);
+    assert!(second.contains("resuming after iteration 1"), "{second}");
+    let after: Vec<Vec<u8>> = maps.values().filter(|v| v.is_string()).map(read).collect();
+    assert!(before == after, "a resumed run wrote other maps");
+    // The densified result relights (every map loads and renders).
+    let stdout = ok(&[
+        "eval",
+        s(&out),
+        "--truth",
+        s(&cap.join("truth")),
+        "--views",
+        "2",
+        "--env-n",
+        "16",
+        "--out",
+        s(&dir.join("report.json")),
+    ]);
+    assert!(stdout.contains("diffuse albedo"), "{stdout}");
+    let report = read_json(&dir.join("report.json"));
+    assert!(report["relight_mean"].as_f64().unwrap().is_finite());
 }

@@ -11,7 +11,7 @@
 
 #[cfg(doc)]
 use crate::brdf::specular_geometry;
-use crate::brdf::{fresnel_dielectric, Microfacet, FRESNEL_IOR};
+use crate::brdf::{fresnel_dielectric, Microfacet, ShadowTable, FRESNEL_IOR};
 use crate::cubemap::{CubeGeometry, CubeMap};
 use glam::Vec3;
 use rayon::prelude::*;
@@ -266,52 +266,97 @@ pub fn fast_acos(x: f32) -> f32 {
     }
 }
 
-/// The specular integrand of one query with its per-query factors hoisted:
-/// `D(theta_h) G'(i) G'(o) F / (4 cos_o)`, i.e. [`specular_geometry`] times the NDF, with
-/// an early exit beyond the footprint and [`fast_acos`].
-struct FastLobe<'a> {
-    brdf: &'a Microfacet,
+/// [`specular_geometry`] for one `(n, wo)` with its per-query factors hoisted and texels
+/// beyond the footprint `lambda` rejected before the arc cosine and the Fresnel term: the
+/// hot loop of every footprint integral (the refinement's design, the lighting kernel, eq.
+/// 10 through [`LobeGeometry::eval`], equal to [`specular_geometry`] to rounding; the fast
+/// path's [`FastLobe`] with [`fast_acos`]).
+#[derive(Clone, Copy)]
+pub struct LobeGeometry<'a> {
+    shadow: &'a ShadowTable,
     n: Vec3,
     wo: Vec3,
     cos_lambda: f32,
     outer: f32,
 }
 
-impl<'a> FastLobe<'a> {
-    fn new(brdf: &'a Microfacet, n: Vec3, wo: Vec3) -> Self {
+impl<'a> LobeGeometry<'a> {
+    /// `None` where the view is at or below the horizon (`n . wo <= 1e-4`).
+    pub fn new(shadow: &'a ShadowTable, n: Vec3, wo: Vec3, lambda_rad: f32) -> Option<Self> {
         let co = n.dot(wo);
-        let outer = brdf.shadow.eval_cos(co) / (4.0 * co);
-        FastLobe {
-            brdf,
+        if co <= 1e-4 {
+            return None;
+        }
+        Some(LobeGeometry {
+            shadow,
             n,
             wo,
-            cos_lambda: brdf.ndf.lambda_rad.cos(),
-            outer,
+            cos_lambda: lambda_rad.min(std::f32::consts::PI).cos(),
+            outer: shadow.eval_cos(co) / (4.0 * co),
+        })
+    }
+
+    /// `(theta_h, G'(i) G'(o) F / (4 cos_o))` for incoming `wi`, as [`specular_geometry`]
+    /// gives it; `None` below the horizon or where `theta_h > lambda`.
+    #[inline]
+    pub fn eval(&self, wi: Vec3) -> Option<(f32, f32)> {
+        let (ci, ch, ci_h) = self.half_vector(wi)?;
+        let f = fresnel_dielectric(ci_h, FRESNEL_IOR);
+        Some((
+            ch.clamp(-1.0, 1.0).acos(),
+            f * self.shadow.eval_cos(ci) * self.outer,
+        ))
+    }
+
+    /// `(n . wi, n . h, wi . h)`, or `None` below the horizon or beyond the footprint.
+    #[inline(always)]
+    fn half_vector(&self, wi: Vec3) -> Option<(f32, f32, f32)> {
+        let ci = self.n.dot(wi);
+        if ci <= 0.0 {
+            return None;
+        }
+        let hv = wi + self.wo;
+        let len2 = hv.length_squared();
+        if len2 < 1e-12 {
+            return None;
+        }
+        let inv = len2.sqrt().recip();
+        let ch = self.n.dot(hv) * inv;
+        if ch < self.cos_lambda {
+            return None;
+        }
+        Some((ci, ch, wi.dot(hv) * inv))
+    }
+}
+
+/// The specular integrand of one query: [`LobeGeometry`] times the NDF.
+struct FastLobe<'a> {
+    ndf: &'a crate::ndf::TabulatedNdf,
+    geometry: Option<LobeGeometry<'a>>,
+}
+
+impl<'a> FastLobe<'a> {
+    fn new(brdf: &'a Microfacet, n: Vec3, wo: Vec3) -> Self {
+        FastLobe {
+            ndf: &brdf.ndf,
+            geometry: LobeGeometry::new(&brdf.shadow, n, wo, brdf.ndf.lambda_rad),
         }
     }
 
     #[inline]
     fn weight(&self, wi: Vec3) -> f32 {
-        let ci = self.n.dot(wi);
-        if ci <= 0.0 {
+        let Some(g) = &self.geometry else {
             return 0.0;
-        }
-        let hv = wi + self.wo;
-        let len2 = hv.length_squared();
-        if len2 < 1e-12 {
+        };
+        let Some((ci, ch, ci_h)) = g.half_vector(wi) else {
             return 0.0;
-        }
-        let inv = len2.sqrt().recip();
-        let ch = self.n.dot(hv) * inv;
-        if ch < self.cos_lambda {
-            return 0.0;
-        }
-        let d = self.brdf.ndf.eval(fast_acos(ch));
+        };
+        let d = self.ndf.eval(fast_acos(ch));
         if d <= 0.0 {
             return 0.0;
         }
-        let f = fresnel_dielectric(wi.dot(hv) * inv, FRESNEL_IOR);
-        d * f * self.brdf.shadow.eval_cos_fast(ci) * self.outer
+        let f = fresnel_dielectric(ci_h, FRESNEL_IOR);
+        d * f * g.shadow.eval_cos_fast(ci) * g.outer
     }
 }
 

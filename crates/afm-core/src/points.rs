@@ -196,6 +196,18 @@ impl SurfacePoints {
     pub fn is_empty(&self) -> bool {
         self.position_object.is_empty()
     }
+
+    /// The points `idx` (increasing) of this set, in that order, under the same layout:
+    /// their map indices still address the full set's maps.
+    pub fn subset(&self, idx: &[usize]) -> SurfacePoints {
+        SurfacePoints {
+            layout: self.layout,
+            position_object: idx.iter().map(|&i| self.position_object[i]).collect(),
+            normal_object: idx.iter().map(|&i| self.normal_object[i]).collect(),
+            uv: idx.iter().map(|&i| self.uv[i]).collect(),
+            map_index: idx.iter().map(|&i| self.map_index[i]).collect(),
+        }
+    }
 }
 
 /// Texel index ranges `[i_lo, i_hi) x [j_lo, j_hi)` whose centres may lie within `margin`

@@ -158,8 +158,22 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
     );
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let bars = Bars::new();
-    let solver = Solver::new(&traces, params.clone(), &bars);
-    let sig = afm_core::recon::input_signature(&traces);
+    // Coarse to fine over the points: the alternation runs on an even subset of them.
+    let subset = afm_core::recon::densify::solve_subset(&traces.points, params.solve_points);
+    let solve_traces = (subset.len() < traces.n_points()).then(|| {
+        eprintln!(
+            "the alternation runs on {} of the {} points (solve_points); the rest are fitted once under its final lighting",
+            subset.len(),
+            traces.n_points()
+        );
+        traces.subset(&subset)
+    });
+    let solver = Solver::new(
+        solve_traces.as_ref().unwrap_or(&traces),
+        params.clone(),
+        &bars,
+    );
+    let sig = afm_core::recon::input_signature(solver.traces);
     let cpath = checkpoint_path(&a.out);
     let preprocessing_s = stages.elapsed_current();
     stages.start("initialisation");
@@ -195,8 +209,14 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
         edges = solver.iterate(&mut ck)?;
         save_checkpoint(&cpath, &ck)?;
     }
+    let rec = match &solve_traces {
+        Some(_) => {
+            stages.start("densifying");
+            Solver::new(&traces, params.clone(), &bars).densify(&ck, &subset, edges)
+        }
+        None => solver.finish(ck, edges),
+    };
     stages.start("writing");
-    let rec = solver.finish(ck, edges);
     let layout = traces.points.layout;
     let mut file = ResultFile::new(
         relative_capture(&a.out, &capture.dir),

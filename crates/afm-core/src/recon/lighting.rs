@@ -21,8 +21,9 @@
 //! `sum_{4 neighbours} |E_m - E_j|^0.8 / 2` divided by `mean(E)^0.8`, the min term is
 //! `min(E) / mean(E)`; the quantum `psi` is a fraction of the channel's mean radiance.
 
-use crate::brdf::{specular_geometry, Microfacet, FRESNEL_IOR};
+use crate::brdf::Microfacet;
 use crate::cubemap::{CubeGeometry, CubeMap};
+use crate::integral::LobeGeometry;
 use crate::synth::Rng;
 use glam::Vec3;
 use rayon::prelude::*;
@@ -380,8 +381,11 @@ impl LightingProblem {
                 let core_cos = (6.0 * m.ndf.half_max_rad() + 1.5 * texel)
                     .min(std::f32::consts::PI)
                     .cos();
+                let Some(lobe) = LobeGeometry::new(&m.shadow, nrm, wo, m.ndf.lambda_rad) else {
+                    return out;
+                };
                 let kernel = |wi: Vec3, dw: f32| -> f32 {
-                    match specular_geometry(&m.shadow, nrm, wi, wo, FRESNEL_IOR) {
+                    match lobe.eval(wi) {
                         Some((th, gf)) => m.ndf.eval(th) * gf * dw,
                         None => 0.0,
                     }

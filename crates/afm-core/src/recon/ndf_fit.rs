@@ -22,9 +22,10 @@
 //! quickly, are left out.
 
 use super::edges::EdgeSet;
-use crate::brdf::{specular_geometry, ShadowTable, FRESNEL_IOR};
+use crate::brdf::ShadowTable;
 use crate::cubemap::CubeGeometry;
 use crate::cubemap::CubeMap;
+use crate::integral::LobeGeometry;
 use crate::ndf::{TabulatedNdf, NDF_SAMPLES};
 use crate::nnls::{nnls_monotone_decreasing, NormalEquations};
 use glam::{Quat, Vec3};
@@ -84,9 +85,12 @@ pub fn fit_point(
         let q = Quat::from_rotation_arc(r, pair.next_mirror_world);
         row.fill(0.0);
         let mut any = false;
+        let Some(lobe) = LobeGeometry::new(shadow, n, wo, lambda_rad) else {
+            continue;
+        };
         edges.for_each_in_cone(geo, index_geo, r, cone, |k, _| {
             let wi = geo.direction[k as usize];
-            if let Some((theta_h, gf)) = specular_geometry(shadow, n, wi, wo, FRESNEL_IOR) {
+            if let Some((theta_h, gf)) = lobe.eval(wi) {
                 if let Some((j, f)) = TabulatedNdf::hat_weights(lambda_rad, theta_h) {
                     let g = enhanced.lookup(q * wi).x - enhanced.data[k as usize].x;
                     let c = (gf * geo.solid_angle_sr[k as usize] * g) as f64;

@@ -20,8 +20,9 @@
 //! a level whose texels are no wider than the current NDF's half width at half maximum
 //! (within 16-128 texels per edge); the monotone constraint carries the shape between.
 
-use crate::brdf::{specular_geometry, ShadowTable, FRESNEL_IOR};
+use crate::brdf::ShadowTable;
 use crate::cubemap::{luminance, CubeGeometry, CubeMap};
+use crate::integral::LobeGeometry;
 use crate::ndf::{TabulatedNdf, NDF_SAMPLES};
 use crate::nnls::{nnls_normal, NormalEquations};
 use glam::Vec3;
@@ -113,13 +114,18 @@ pub fn design(
     let core_cos = (8.0 * core_rad + 1.5 * texel)
         .min(std::f32::consts::PI)
         .cos();
+    let Some(lobe) = LobeGeometry::new(shadow, n, wo, lambda_rad) else {
+        return a;
+    };
+    let inv_step = (NDF_SAMPLES - 1) as f32 / lambda_rad;
     let mut add = |wi: Vec3, dw: f32, e: f32| {
-        if let Some((th, gf)) = specular_geometry(shadow, n, wi, wo, FRESNEL_IOR) {
-            if let Some((j, f)) = TabulatedNdf::hat_weights(lambda_rad, th) {
-                let c = (gf * dw * e) as f64;
-                a[j] += c * (1.0 - f) as f64;
-                a[j + 1] += c * f as f64;
-            }
+        if let Some((th, gf)) = lobe.eval(wi) {
+            let x = th * inv_step;
+            let j = (x as usize).min(NDF_SAMPLES - 2);
+            let f = (x - j as f32).min(1.0);
+            let c = (gf * dw * e) as f64;
+            a[j] += c * (1.0 - f) as f64;
+            a[j + 1] += c * f as f64;
         }
     };
     let nn = geo.n;

@@ -48,6 +48,25 @@ impl TraceSet {
         }
     }
 
+    /// The traces of the points `idx` (increasing) only.
+    pub fn subset(&self, idx: &[usize]) -> TraceSet {
+        let nf = self.n_frames();
+        let mut radiance = Vec::with_capacity(idx.len() * nf);
+        let mut valid = Vec::with_capacity(idx.len() * nf);
+        for &p in idx {
+            radiance.extend_from_slice(&self.radiance[p * nf..(p + 1) * nf]);
+            valid.extend_from_slice(&self.valid[p * nf..(p + 1) * nf]);
+        }
+        TraceSet {
+            points: self.points.subset(idx),
+            camera: self.camera,
+            poses: self.poses.clone(),
+            rotations: self.rotations.clone(),
+            radiance,
+            valid,
+        }
+    }
+
     /// Number of points.
     pub fn n_points(&self) -> usize {
         self.points.len()
