@@ -258,6 +258,20 @@ fn a_glossy_sphere_solved_on_a_quarter_of_its_points_densifies_within_ten_percen
         v.sort_by(|a, b| a.total_cmp(b));
         v[v.len() / 2]
     };
+    // ... and they were fitted, not copied: few keep their nearest solved point's exactly.
+    let near = afm_core::recon::densify::nearest_coarse(&coarse.points, &points);
+    let others: Vec<usize> = (0..points.len())
+        .filter(|p| subset.binary_search(p).is_err() && result.checkpoint.points[*p].seen)
+        .collect();
+    let copied = others
+        .iter()
+        .filter(|&&p| result.checkpoint.points[p].rho_d == ck.points[near[p]].rho_d)
+        .count();
+    assert!(
+        copied * 10 < others.len(),
+        "{copied} of {} densified points kept a copied albedo",
+        others.len()
+    );
     let solved = median(&mut subset.iter().cloned());
     let others = median(&mut (0..points.len()).filter(|p| subset.binary_search(p).is_err()));
     assert!(

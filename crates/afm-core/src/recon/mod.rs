@@ -1293,8 +1293,8 @@ impl<'a> Solver<'a> {
         }
     }
 
-    /// Whether the albedo stage (and the monotone guard after it) evaluates the lobes with
-    /// shadowing: from the previous iteration's NDF, so not in the first (§4.4: `G = 1`).
+    /// Whether the albedo stage evaluates the lobes with shadowing: from the previous
+    /// iteration's NDF, so not in the first (§4.4: `G = 1`).
     fn albedo_shadowing(ck: &Checkpoint) -> bool {
         ck.iteration > 0 || !ck.history.is_empty()
     }
@@ -1427,15 +1427,14 @@ impl<'a> Solver<'a> {
 
     /// Restores each point's material from `before` where it fitted the point's trace
     /// better than the new one under the current lighting (squared RGB residual over all
-    /// valid frames, shadowing as in the albedo stage). Returns how many points were
-    /// restored.
+    /// valid frames, shadowing from each NDF). Returns how many points were restored.
     pub fn keep_better_points(&self, ck: &mut Checkpoint, before: &[PointState]) -> usize {
         self.keep_better_points_given(ck, before, None)
     }
 
     /// [`Solver::keep_better_points`] with the new materials' residuals already known
     /// (what [`Solver::albedo_stage`] returns), so only the previous materials' traces are
-    /// evaluated.
+    /// evaluated; they serve only where that stage used shadowing too.
     fn keep_better_points_given(
         &self,
         ck: &mut Checkpoint,
@@ -1632,15 +1631,13 @@ impl<'a> Solver<'a> {
         // 2. Where that explains the trace clearly worse than it explains the solved
         //    point's own, the point's own lobe, then its albedos again.
         let relative = |r: Option<(f64, f64)>| r.map(|(r2, i2)| r2 / i2.max(1e-30));
+        let ratio = self.params.densify_refine_ratio as f64;
         let refine: Vec<bool> = (0..tr.n_points())
-            .map(
-                |p| match (relative(r_start[p]), relative(r_start[subset[near[p]]])) {
-                    (Some(own), Some(solved)) => {
-                        self.params.refine && own > self.params.densify_refine_ratio as f64 * solved
-                    }
-                    _ => false,
-                },
-            )
+            .map(|p| {
+                let own = relative(r_start[p]);
+                let solved = relative(r_start[subset[near[p]]]);
+                self.params.refine && matches!((own, solved), (Some(o), Some(s)) if o > ratio * s)
+            })
             .collect();
         let refined = refine.iter().filter(|r| **r).count();
         let (mut ndf_s, mut kept) = (0.0, 0);

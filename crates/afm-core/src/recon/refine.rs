@@ -117,15 +117,13 @@ pub fn design(
     let Some(lobe) = LobeGeometry::new(shadow, n, wo, lambda_rad) else {
         return a;
     };
-    let inv_step = (NDF_SAMPLES - 1) as f32 / lambda_rad;
     let mut add = |wi: Vec3, dw: f32, e: f32| {
         if let Some((th, gf)) = lobe.eval(wi) {
-            let x = th * inv_step;
-            let j = (x as usize).min(NDF_SAMPLES - 2);
-            let f = (x - j as f32).min(1.0);
-            let c = (gf * dw * e) as f64;
-            a[j] += c * (1.0 - f) as f64;
-            a[j + 1] += c * f as f64;
+            if let Some((j, f)) = TabulatedNdf::hat_weights(lambda_rad, th) {
+                let c = (gf * dw * e) as f64;
+                a[j] += c * (1.0 - f) as f64;
+                a[j + 1] += c * f as f64;
+            }
         }
     };
     let nn = geo.n;
