@@ -336,3 +336,77 @@ fn the_monotone_guard_restores_exactly_the_materials_that_fit_worse() {
     assert_eq!(kept, spoiled_new);
     assert_eq!(ck.points, start);
 }
+
+#[test]
+fn the_residual_breakdown_finds_a_material_whose_data_is_ten_percent_brighter() {
+    // Observations replaced by the forward model's own prediction at the truth, then those
+    // of one material made 10% brighter: every bin of the other materials is exact, and
+    // that material's bias is (1 - 1.1) / 1.1 = -0.0909.
+    let (_mesh, points, mut traces, truth, _camera) = small_capture();
+    let maps = afm_core::synth::truth_maps(&points, &truth);
+    assert!(
+        truth.iter().any(|m| m.rho_s.x > 10.0),
+        "the patchwork has a metal"
+    );
+    let env = Procedural::Studio.to_cubemap(32);
+    let lit = Lighting::new(env.clone());
+    // The materials as the solver models them (tabulated NDFs, shadowing from them).
+    let ck = {
+        let solver = Solver::new(&traces, params(), &NoProgress);
+        afm_core::recon::oracle::truth_checkpoint(&solver, &maps, &env)
+    };
+    for p in 0..traces.n_points() {
+        let t = traces.points.map_index[p] as usize;
+        let scale = if maps.specular_albedo[t][0] > 10.0 {
+            1.1
+        } else {
+            1.0
+        };
+        let m = Solver::material(&ck.points[p], true);
+        for f in 0..traces.n_frames() {
+            let i = traces.index(p, f);
+            if traces.valid[i] {
+                let (n, v) = (traces.normal_world(p, f), traces.view_world(p, f));
+                traces.radiance[i] = Prefiltered::eval_one(&lit, &m, n, v) * scale;
+            }
+        }
+    }
+    let solver = Solver::new(&traces, params(), &NoProgress);
+    let rows = afm_core::recon::oracle::residual_breakdown(&solver, &ck, &maps, "truth");
+    let groups = afm_core::recon::oracle::material_groups(&maps, None);
+    let metal = groups
+        .iter()
+        .position(|g| maps.specular_albedo[g[0]][0] > 10.0)
+        .unwrap();
+    let value = |metric: &str| rows.iter().find(|r| r.metric == metric).map(|r| r.value);
+    let mut checked = 0;
+    for (g, _) in groups.iter().enumerate() {
+        for at in ["interior", "border"] {
+            let Some(bias) = value(&format!("material {g} {at}: bias")) else {
+                continue;
+            };
+            let rel = value(&format!("material {g} {at}: rel.")).unwrap();
+            if g == metal {
+                assert!((bias + 0.1 / 1.1).abs() < 2e-3, "{at}: bias {bias}");
+                assert!(
+                    (rel - (0.1f64 / 1.1).powi(2)).abs() < 1e-3,
+                    "{at}: rel {rel}"
+                );
+            } else {
+                assert!(
+                    bias.abs() < 1e-4 && rel < 1e-6,
+                    "material {g} {at}: {bias} {rel}"
+                );
+            }
+            checked += 1;
+        }
+    }
+    assert!(checked >= 6, "{rows:?}");
+    // The shares of the normal-angle bins add up to the whole.
+    let shares: f64 = rows
+        .iter()
+        .filter(|r| r.metric.starts_with("n.v") && r.metric.ends_with("share"))
+        .map(|r| r.value)
+        .sum();
+    assert!((shares - 1.0).abs() < 1e-9, "{shares}");
+}

@@ -275,6 +275,7 @@ fn eval_of_the_truth_is_exact_and_of_an_altered_result_is_not() {
         "{r}"
     );
     assert!(r["ndf"].as_f64().unwrap() < 1e-4, "{r}");
+    assert!(r["lighting"].as_f64().unwrap() < 1e-4, "{r}");
 
     // Halve the diffuse albedo of every other valid point.
     let (_, mut file, mut maps) = afm_core::result::read_result(&truth).unwrap();
@@ -296,8 +297,18 @@ fn eval_of_the_truth_is_exact_and_of_an_altered_result_is_not() {
     for f in [&file.lighting, &file.lighting_cube, &file.edges] {
         std::fs::copy(truth.join(f), altered.join(f)).unwrap();
     }
+    // ... and double every third pixel of the lighting's cube cross.
+    let cube = altered.join(&file.lighting_cube);
+    let mut img = afm_core::io::read_rgb_f32(&cube).unwrap();
+    for (i, v) in img.data.iter_mut().enumerate() {
+        if i % 3 == 0 {
+            *v = v.map(|x| 2.0 * x);
+        }
+    }
+    afm_core::io::write_exr_rgb(&cube, &img).unwrap();
     afm_core::result::write_result(&altered, &file, &maps).unwrap();
     let r = eval(&altered, &dir.path().join("altered.json"));
+    assert!(r["lighting"].as_f64().unwrap() > 0.05, "{r}");
     let worst = r["relight"]
         .as_array()
         .unwrap()
@@ -977,7 +988,7 @@ fn reconstruct_densifies_a_subset_and_resumes_to_the_same_maps() {
         ],
     );
     let out = dir.join("result");
-    let run = |extra: &[&str]| -> String {
+    let invoke = |extra: &[&str]| -> (bool, String) {
         let mut args = vec![
             "reconstruct",
             s(&cap),
@@ -985,15 +996,22 @@ fn reconstruct_densifies_a_subset_and_resumes_to_the_same_maps() {
             s(&out),
             "--points",
             "24x24",
-            "--iterations",
-            "1",
             "--params",
             s(&params),
         ];
+        if !extra.contains(&"--iterations") {
+            args.extend_from_slice(&["--iterations", "1"]);
+        }
         args.extend_from_slice(extra);
         let o = afm(&args);
-        let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
-        assert!(o.status.success(), "afm {args:?} failed:\n{stderr}");
+        (
+            o.status.success(),
+            String::from_utf8_lossy(&o.stderr).into_owned(),
+        )
+    };
+    let run = |extra: &[&str]| -> String {
+        let (succeeded, stderr) = invoke(extra);
+        assert!(succeeded, "afm reconstruct {extra:?} failed:\n{stderr}");
         stderr
     };
     let first = run(&[]);
@@ -1011,6 +1029,19 @@ fn reconstruct_densifies_a_subset_and_resumes_to_the_same_maps() {
     assert!(second.contains("resuming after iteration 1"), "{second}");
     let after: Vec<Vec<u8>> = maps.values().filter(|v| v.is_string()).map(read).collect();
     assert!(before == after, "a resumed run wrote other maps");
+    // A resumed run may go on past the checkpoint's iteration limit; any other changed
+    // parameter is refused.
+    let third = run(&["--resume", "--iterations", "2"]);
+    assert!(third.contains("resuming after iteration 1"), "{third}");
+    let iterations = read_json(&out.join("result.json"))["stats"]["iterations"]
+        .as_array()
+        .map(Vec::len);
+    assert_eq!(iterations, Some(3), "initialisation and two iterations");
+    let (succeeded, err) = invoke(&["--resume", "--seed", "7"]);
+    assert!(
+        !succeeded && err.contains("checkpoint was made from another"),
+        "{err}"
+    );
     // The densified result relights (every map loads and renders).
     let stdout = ok(&[
         "eval",

@@ -207,6 +207,13 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         }
     };
 
+    // The recovered lighting against the capture's, both as cube maps (scale aligned per
+    // channel, solid-angle weighted); absent for a capture of real footage.
+    let lighting = match (truth.lighting(), result.lighting()) {
+        (Some(t), Some(r)) => afm_core::recon::oracle::lighting_error(&t, &r),
+        _ => None,
+    };
+
     let relit: Vec<f64> = rows
         .iter()
         .filter_map(|(_, e)| e.map(|e| e.error))
@@ -236,6 +243,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         specular.map(|e| e.count).unwrap_or(0)
     );
     println!("{:<28} {:>12}", "NDF (mean rel. L2)", fmt_err(ndf));
+    println!("{:<28} {:>12}", "lighting", fmt_err(lighting));
     for n in &notes {
         println!("note: {n}");
     }
@@ -265,6 +273,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         "diffuse_albedo": aligned_json(&diffuse),
         "specular_albedo": aligned_json(&specular),
         "ndf": ndf,
+        "lighting": lighting,
         "notes": notes,
         "seconds": stages.seconds_json(),
     });

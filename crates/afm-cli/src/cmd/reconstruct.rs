@@ -34,7 +34,8 @@ pub struct ReconstructArgs {
     /// Seed of every random choice (the result is deterministic for a seed).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Continue from the checkpoint in the output folder.
+    /// Continue from the checkpoint in the output folder. Every parameter must match the
+    /// checkpoint's except `--iterations`, so a finished run can be continued for more.
     #[arg(long)]
     pub resume: bool,
     /// A JSON file of `Params` overrides (any subset of the keys in result.json "params").
@@ -180,7 +181,7 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
     let mut ck: Checkpoint = if a.resume && cpath.exists() {
         let text = std::fs::read_to_string(&cpath)
             .with_context(|| format!("reading {}", cpath.display()))?;
-        let ck: Checkpoint = serde_json::from_str(&text)
+        let mut ck: Checkpoint = serde_json::from_str(&text)
             .with_context(|| format!("{}: not a checkpoint", cpath.display()))?;
         if ck.format != CHECKPOINT_FORMAT {
             bail!(
@@ -189,13 +190,24 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
                 ck.format
             );
         }
-        if ck.input_signature != sig || ck.params != params {
+        // `--iterations` may differ: a resumed run can go on past the old limit (or stop
+        // at a lower one). Every other parameter must match.
+        let same_params = Params {
+            iterations: params.iterations,
+            ..ck.params.clone()
+        } == params;
+        if ck.input_signature != sig || !same_params {
             bail!(
                 "{}: the checkpoint was made from another capture, point set or parameters; remove it or run without --resume",
                 cpath.display()
             );
         }
-        eprintln!("resuming after iteration {}", ck.iteration);
+        eprintln!(
+            "resuming after iteration {}{}",
+            ck.iteration,
+            if ck.converged { " (converged)" } else { "" }
+        );
+        ck.params.iterations = params.iterations;
         ck
     } else {
         let mut ck = solver.initialise()?;

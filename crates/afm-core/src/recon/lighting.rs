@@ -41,7 +41,14 @@ pub struct WalkParams {
     pub quantum: f32,
     /// Quantum modifier `gamma` (0.5).
     pub quantum_modifier: f32,
-    /// Weight `lambda` of the `|grad E|^0.8` prior (0.01).
+    /// Weight `lambda` of the `|grad E|^0.8` prior. The paper's 0.01 weighs a sum of
+    /// squared residuals over every observation in its own (unstated) units; under our
+    /// scales (see the module docs) it is far stronger, and a sparse-gradient prior lowers
+    /// its cost by spreading a light source's energy: given the true materials of the
+    /// `studio.exr` patchwork (`afm validate oracle --only lighting`), the texels that
+    /// hold the truth's light sources kept 55% of their energy at 0.01 and 69% at 0.001,
+    /// and the lighting error fell from 72% to 58%. Default 0.001 (measured in the whole
+    /// reconstruction in ARCHITECTURE.md).
     pub lambda: f32,
     /// Exponent of the sparse gradient prior (0.8).
     pub exponent: f32,
@@ -100,7 +107,7 @@ impl Default for WalkParams {
             min_acceptance: 0.4,
             quantum: 0.05,
             quantum_modifier: 0.5,
-            lambda: 0.01,
+            lambda: 0.001,
             exponent: 0.8,
             lambda_reg: 0.01,
             max_work_per_level: 2e7,

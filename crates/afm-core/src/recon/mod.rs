@@ -75,7 +75,16 @@ pub struct Params {
     pub tau_r_decay: f32,
     /// Energy kept by the NDF footprint after the first estimate (§4.4: 95%).
     pub footprint_energy: f32,
-    /// Measure the initial NDF's footprint (§4.4's 95% angle, times 1.2) as in
+    /// The footprint is this many times the first estimate's `footprint_energy` angle
+    /// (not in the paper, which keeps the angle itself). The first estimate fits a
+    /// hallucinated environment that is the trace itself, already blurred by the lobe, so
+    /// it comes out narrow (the metal of the `studio.exr` patchwork: 0.58 of its true 95%
+    /// angle), and a footprint at its 95% angle cuts off the tail every later estimate
+    /// would need to widen; the diffuse albedo takes the tail's energy instead. 3 lets
+    /// the later estimates widen (measured in ARCHITECTURE.md; it was 1.2).
+    #[serde(default = "default_footprint_scale")]
+    pub footprint_scale: f32,
+    /// Measure the initial NDF's footprint (§4.4's 95% angle, times `footprint_scale`) as in
     /// [`Params::bandwidth_from_core`]: the smaller of the 95%-energy angle and the
     /// Beckmann-equivalent 95% angle of the NDF's core (not in the paper). The first NDF is
     /// fitted with `rho_d = 0` to traces whose slow diffuse ramps the shock filter turns into
@@ -237,6 +246,10 @@ pub struct Params {
     pub densify_observations: usize,
 }
 
+fn default_footprint_scale() -> f32 {
+    3.0
+}
+
 fn default_densify_refine_ratio() -> f32 {
     1.5
 }
@@ -253,6 +266,7 @@ impl Default for Params {
             tau_r_fraction: 0.1,
             tau_r_decay: 0.9,
             footprint_energy: 0.95,
+            footprint_scale: default_footprint_scale(),
             footprint_from_core: false,
             bandwidth_energy: 0.95,
             lighting_max_n: 128,
@@ -594,7 +608,7 @@ impl<'a> Solver<'a> {
                 self.progress.advance(1);
                 let (ndf, crossed) = match first {
                     Some(ndf) => {
-                        let lambda = (1.2
+                        let lambda = (self.params.footprint_scale
                             * bandwidth_angle_rad(
                                 &ndf,
                                 self.params.footprint_energy,

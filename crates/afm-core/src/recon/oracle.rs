@@ -61,6 +61,56 @@ pub fn lighting_error(truth: &CubeMap, result: &CubeMap) -> Option<f64> {
     aligned_error((0..geo.len()).map(|k| (t.data[k] * w[k], r.data[k] * w[k]))).map(|e| e.error)
 }
 
+/// [`lighting_error`] split into where the truth is bright (texels above four times its
+/// mean luminance: the light sources) and the rest, each scale aligned on its own, and the
+/// result's share of the scene's energy in the truth's bright texels against the truth's
+/// own share (below 1: the sources are smeared out, or dimmed).
+pub fn lighting_error_parts(truth: &CubeMap, result: &CubeMap) -> [(String, f64); 3] {
+    let n = 32;
+    let (t, r) = (truth.resampled(n), result.resampled(n));
+    let geo = CubeGeometry::new(n);
+    let w: Vec<f32> = geo.solid_angle_sr.iter().map(|s| s.sqrt()).collect();
+    let lum = |v: glam::Vec3| crate::cubemap::luminance(v);
+    let total_sa: f32 = geo.solid_angle_sr.iter().sum();
+    let mean = (0..geo.len())
+        .map(|k| lum(t.data[k]) * geo.solid_angle_sr[k])
+        .sum::<f32>()
+        / total_sa;
+    let bright: Vec<bool> = (0..geo.len())
+        .map(|k| lum(t.data[k]) > 4.0 * mean)
+        .collect();
+    let bright = &bright;
+    let (t, r, w) = (&t, &r, &w);
+    let part = |b: bool| {
+        aligned_error(
+            (0..geo.len())
+                .filter(move |&k| bright[k] == b)
+                .map(|k| (t.data[k] * w[k], r.data[k] * w[k])),
+        )
+        .map(|e| e.error)
+        .unwrap_or(f64::NAN)
+    };
+    let share = |m: &CubeMap| -> f64 {
+        let (mut b, mut all) = (0.0f64, 0.0f64);
+        for k in 0..geo.len() {
+            let e = (lum(m.data[k]) * geo.solid_angle_sr[k]) as f64;
+            all += e;
+            if bright[k] {
+                b += e;
+            }
+        }
+        b / all.max(1e-300)
+    };
+    [
+        ("lighting error, bright texels".into(), part(true)),
+        ("lighting error, the rest".into(), part(false)),
+        (
+            "energy share in bright texels, result / truth".into(),
+            share(r) / share(t).max(1e-300),
+        ),
+    ]
+}
+
 /// The points of each distinct truth material (at most 8 materials; patchworks have a
 /// few), counting only points valid in the truth and, if given, in `result`.
 pub fn material_groups(truth: &MaterialMaps, result: Option<&MaterialMaps>) -> Vec<Vec<usize>> {
@@ -198,6 +248,149 @@ pub fn push_material_errors(
     put("valid points", Some(valid));
 }
 
+/// Where the forward model misses the data at `ck` (the truth, for a synthetic capture):
+/// each bin's share of the squared residual and its own relative residual
+/// `sum |r|^2 / sum |I|^2`, binned by `cos(normal, view)`, by the observation's radiance
+/// relative to its point's brightest, and by truth material; and the model's bias
+/// `sum (model - data) / sum data` (luminance) per bin. At the truth a perfect model
+/// would score zero everywhere; what remains is what the reconstruction cannot fit
+/// without moving away from the truth.
+pub fn residual_breakdown(
+    solver: &Solver,
+    ck: &Checkpoint,
+    truth: &MaterialMaps,
+    label: &str,
+) -> Vec<OracleRow> {
+    use crate::integral::{Lighting, Prefiltered};
+    use rayon::prelude::*;
+    const COS_BINS: usize = 5;
+    const PEAK_BINS: usize = 4;
+    let tr = solver.traces;
+    let env = Lighting::new(Solver::lighting_map(ck));
+    let groups = material_groups(truth, None);
+    let mut group_of = vec![usize::MAX; truth.len()];
+    for (g, members) in groups.iter().enumerate() {
+        for &t in members {
+            group_of[t] = g;
+        }
+    }
+    // Points of an atlas whose 8 neighbouring texels all hold their own truth material:
+    // pixels there mix only points of one material.
+    let interior = |t: usize| -> bool {
+        let crate::points::PointLayout::Uv { width, height } = truth.layout else {
+            return false;
+        };
+        let (w, h) = (width as i64, height as i64);
+        let (i, j) = (t as i64 % w, t as i64 / w);
+        (-1..=1).all(|dj| {
+            (-1..=1).all(|di| {
+                let (x, y) = ((i + di).rem_euclid(w), (j + dj).clamp(0, h - 1));
+                group_of[(y * w + x) as usize] == group_of[t]
+            })
+        })
+    };
+    let n_bins = COS_BINS + PEAK_BINS + 2 * groups.len();
+    // Per bin: squared residual, squared observation, signed luminance residual,
+    // luminance observation.
+    let sums = (0..tr.n_points())
+        .into_par_iter()
+        .filter(|&p| ck.points[p].seen)
+        .map(|p| {
+            let mut acc = vec![[0.0f64; 4]; n_bins];
+            let m = Solver::material(&ck.points[p], ck.iteration > 0);
+            let frames: Vec<usize> = (0..tr.n_frames())
+                .filter(|&f| tr.valid[tr.index(p, f)])
+                .collect();
+            let peak = frames
+                .iter()
+                .map(|&f| crate::cubemap::luminance(tr.radiance[tr.index(p, f)]))
+                .fold(0.0f32, f32::max)
+                .max(1e-12);
+            let t = tr.points.map_index[p] as usize;
+            let (g, inside) = (group_of[t], interior(t));
+            for &f in &frames {
+                let (n, v) = (tr.normal_world(p, f), tr.view_world(p, f));
+                let obs = tr.radiance[tr.index(p, f)];
+                let model = Prefiltered::eval_one(&env, &m, n, v);
+                let r = model - obs;
+                let lum = crate::cubemap::luminance(obs);
+                let e = [
+                    r.length_squared() as f64,
+                    obs.length_squared() as f64,
+                    crate::cubemap::luminance(r) as f64,
+                    lum as f64,
+                ];
+                let cos_bin =
+                    ((n.dot(v).clamp(0.0, 1.0) * COS_BINS as f32) as usize).min(COS_BINS - 1);
+                let peak_bin =
+                    ((lum / peak * PEAK_BINS as f32) as usize).min(PEAK_BINS - 1) + COS_BINS;
+                let mut bins = vec![cos_bin, peak_bin];
+                if g != usize::MAX {
+                    bins.push(COS_BINS + PEAK_BINS + 2 * g + usize::from(!inside));
+                }
+                for b in bins {
+                    for k in 0..4 {
+                        acc[b][k] += e[k];
+                    }
+                }
+            }
+            acc
+        })
+        .reduce(
+            || vec![[0.0f64; 4]; n_bins],
+            |mut a, b| {
+                for (x, y) in a.iter_mut().zip(&b) {
+                    for k in 0..4 {
+                        x[k] += y[k];
+                    }
+                }
+                a
+            },
+        );
+    let total_r2: f64 = sums[..COS_BINS].iter().map(|b| b[0]).sum();
+    let total_i2: f64 = sums[..COS_BINS].iter().map(|b| b[1]).sum();
+    let mut rows = Vec::new();
+    let mut push = |metric: String, v: f64| {
+        rows.push(OracleRow {
+            experiment: label.to_string(),
+            metric,
+            value: v,
+        })
+    };
+    push("relative residual".into(), total_r2 / total_i2.max(1e-300));
+    for (b, s) in sums.iter().enumerate() {
+        let name = if b < COS_BINS {
+            format!(
+                "n.v {:.1}-{:.1}",
+                b as f64 / COS_BINS as f64,
+                (b + 1) as f64 / COS_BINS as f64
+            )
+        } else if b < COS_BINS + PEAK_BINS {
+            let k = b - COS_BINS;
+            format!(
+                "I/peak {:.2}-{:.2}",
+                k as f64 / PEAK_BINS as f64,
+                (k + 1) as f64 / PEAK_BINS as f64
+            )
+        } else {
+            let k = b - COS_BINS - PEAK_BINS;
+            let at = if k.is_multiple_of(2) {
+                "interior"
+            } else {
+                "border"
+            };
+            format!("material {} {at}", k / 2)
+        };
+        if s[1] <= 0.0 {
+            continue;
+        }
+        push(format!("{name}: share"), s[0] / total_r2.max(1e-300));
+        push(format!("{name}: rel."), s[0] / s[1]);
+        push(format!("{name}: bias"), s[2] / s[3].max(1e-300));
+    }
+    rows
+}
+
 /// The experiments [`run`] knows, in the order it runs them.
 pub const EXPERIMENTS: [&str; 6] = ["albedo", "ndf", "refine", "lighting", "alternate", "init"];
 
@@ -224,6 +417,7 @@ pub fn run(
     // 1. The forward model at the truth.
     let e = "truth (forward model)";
     row(&mut rows, e, "objective", solver.objective(&truth_ck));
+    rows.extend(residual_breakdown(solver, &truth_ck, truth, e));
 
     if on("albedo") {
         // 2. Albedos given the true NDFs and lighting.
@@ -292,6 +486,9 @@ pub fn run(
             "lighting error",
             lighting_error(truth_lighting, &env).unwrap_or(f64::NAN),
         );
+        for (metric, v) in lighting_error_parts(truth_lighting, &env) {
+            row(&mut rows, e, &metric, v);
+        }
         row(
             &mut rows,
             e,
@@ -329,6 +526,9 @@ pub fn run(
                 "lighting error",
                 lighting_error(truth_lighting, &env).unwrap_or(f64::NAN),
             );
+            for (metric, v) in lighting_error_parts(truth_lighting, &env) {
+                row(&mut rows, &e, &metric, v);
+            }
             row(&mut rows, &e, "objective", solver.objective(&ck));
         }
     }
