@@ -62,9 +62,10 @@ pub fn lighting_error(truth: &CubeMap, result: &CubeMap) -> Option<f64> {
 }
 
 /// [`lighting_error`] split into where the truth is bright (texels above four times its
-/// mean luminance: the light sources) and the rest, each scale aligned on its own, and the
-/// result's share of the scene's energy in the truth's bright texels against the truth's
-/// own share (below 1: the sources are smeared out, or dimmed).
+/// mean luminance: the light sources) and the rest, each scale aligned on its own (so a
+/// light dimmed evenly scores little in its own texels), and the result's share of the
+/// scene's energy in the truth's bright texels against the truth's own share (below 1:
+/// the sources are smeared out, or dimmed).
 pub fn lighting_error_parts(truth: &CubeMap, result: &CubeMap) -> [(String, f64); 3] {
     let n = 32;
     let (t, r) = (truth.resampled(n), result.resampled(n));
@@ -548,4 +549,46 @@ pub fn run(
         row(&mut rows, e, "objective", solver.objective(&ck));
     }
     Ok((rows, given_lighting))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::Vec3;
+
+    /// A dim sky with a bright 2x2-texel light on one face of a 32-texel cube map.
+    fn sky_with_a_light() -> CubeMap {
+        let mut m = CubeMap::new(32);
+        for v in &mut m.data {
+            *v = Vec3::splat(0.2);
+        }
+        for (j, i) in [(10, 10), (10, 11), (11, 10), (11, 11)] {
+            m.data[j * 32 + i] = Vec3::splat(500.0);
+        }
+        m
+    }
+
+    #[test]
+    fn lighting_error_parts_are_zero_at_the_truth_and_see_a_smeared_light() {
+        let truth = sky_with_a_light();
+        let [bright, rest, share] = lighting_error_parts(&truth, &truth).map(|(_, v)| v);
+        assert!(bright < 1e-6 && rest < 1e-6, "{bright} {rest}");
+        assert!((share - 1.0).abs() < 1e-9, "{share}");
+        // Scaled: the errors are scale invariant, the energy share too.
+        let mut scaled = truth.clone();
+        for v in &mut scaled.data {
+            *v *= 3.0;
+        }
+        let [bright, rest, share] = lighting_error_parts(&truth, &scaled).map(|(_, v)| v);
+        assert!(bright < 1e-6 && rest < 1e-6 && (share - 1.0).abs() < 1e-6);
+        // The light spread over four times its texels at a quarter of its radiance: the
+        // same energy, but most of it outside the light's own texels.
+        let smeared = truth.resampled(8).resampled(32);
+        let [bright, rest, share] = lighting_error_parts(&truth, &smeared).map(|(_, v)| v);
+        // Each part is scale aligned on its own, so the light's texels, dimmed about evenly,
+        // score a smaller error than the sky around them, which now holds the light's
+        // energy; the share sees the dimming.
+        assert!(share < 0.5, "share {share}");
+        assert!(rest > 0.9 && bright < rest, "{bright} {rest}");
+    }
 }
