@@ -293,7 +293,9 @@ pub fn residual_breakdown(
     let n_bins = COS_BINS + PEAK_BINS + 2 * groups.len();
     // Per bin: squared residual, squared observation, signed luminance residual,
     // luminance observation.
-    let sums = (0..tr.n_points())
+    // Per-point sums collected in point order and added up sequentially, so the table is
+    // the same whatever the threads do.
+    let per_point: Vec<Vec<[f64; 4]>> = (0..tr.n_points())
         .into_par_iter()
         .filter(|&p| ck.points[p].seen)
         .map(|p| {
@@ -325,11 +327,12 @@ pub fn residual_breakdown(
                     ((n.dot(v).clamp(0.0, 1.0) * COS_BINS as f32) as usize).min(COS_BINS - 1);
                 let peak_bin =
                     ((lum / peak * PEAK_BINS as f32) as usize).min(PEAK_BINS - 1) + COS_BINS;
-                let mut bins = vec![cos_bin, peak_bin];
-                if g != usize::MAX {
-                    bins.push(COS_BINS + PEAK_BINS + 2 * g + usize::from(!inside));
-                }
-                for b in bins {
+                let material_bin =
+                    (g != usize::MAX).then(|| COS_BINS + PEAK_BINS + 2 * g + usize::from(!inside));
+                for b in [Some(cos_bin), Some(peak_bin), material_bin]
+                    .into_iter()
+                    .flatten()
+                {
                     for k in 0..4 {
                         acc[b][k] += e[k];
                     }
@@ -337,17 +340,15 @@ pub fn residual_breakdown(
             }
             acc
         })
-        .reduce(
-            || vec![[0.0f64; 4]; n_bins],
-            |mut a, b| {
-                for (x, y) in a.iter_mut().zip(&b) {
-                    for k in 0..4 {
-                        x[k] += y[k];
-                    }
-                }
-                a
-            },
-        );
+        .collect();
+    let mut sums = vec![[0.0f64; 4]; n_bins];
+    for acc in &per_point {
+        for (x, y) in sums.iter_mut().zip(acc) {
+            for k in 0..4 {
+                x[k] += y[k];
+            }
+        }
+    }
     let total_r2: f64 = sums[..COS_BINS].iter().map(|b| b[0]).sum();
     let total_i2: f64 = sums[..COS_BINS].iter().map(|b| b[1]).sum();
     let mut rows = Vec::new();
