@@ -201,6 +201,42 @@ fn glossy_capture() -> Capture {
 /// diffuse luminance ratio about 2.6) reconstructed with the default parameters must relight
 /// within 10% under an environment and at poses the capture did not contain.
 #[test]
+fn the_lighting_kernel_cap_thins_the_rows_of_the_levels_that_would_pass_it() {
+    let (_, _, traces, _, _) = small_capture();
+    let solve = |cap: usize| {
+        let p = Params {
+            lighting_max_kernel_entries: cap,
+            ..params()
+        };
+        let solver = Solver::new(&traces, p, &NoProgress);
+        solver.initialise().unwrap().history[0]
+            .lighting_levels
+            .clone()
+    };
+    let free = solve(usize::MAX);
+    assert!(free.len() >= 2, "the solve must pass several levels");
+    let largest = free.iter().map(|l| l.kernel_entries).max().unwrap();
+    let cap = largest / 3;
+    let capped = solve(cap);
+    assert_eq!(capped.len(), free.len(), "the cap thins rows, not levels");
+    // The first level is never thinned; every later one is predicted from the one
+    // before it and stays near the cap.
+    assert_eq!(capped[0].rows, free[0].rows);
+    for (c, f) in capped.iter().zip(&free).skip(1) {
+        assert!(
+            (c.kernel_entries as f64) < 1.5 * cap as f64,
+            "level {}: {} entries against the cap {cap}",
+            c.n,
+            c.kernel_entries
+        );
+        if f.kernel_entries > cap {
+            assert!(c.rows < f.rows, "level {}: {} rows", c.n, c.rows);
+        }
+        assert!(c.objective_after.is_finite());
+    }
+}
+
+#[test]
 fn a_glossy_sphere_relights_within_ten_percent() {
     let (mesh, points, traces, truth, camera) = glossy_capture();
     let params = Params {

@@ -254,6 +254,57 @@ fn eval(result: &Path, report: &Path) -> Value {
 }
 
 #[test]
+fn eval_shades_as_the_capture_did_unless_told_and_scores_the_truth_exactly_either_way() {
+    let dir = tempfile::tempdir().unwrap();
+    let score = |truth: &Path, name: &str, extra: &[&str]| -> Value {
+        let report = dir.path().join(name);
+        let mut args = vec![
+            "eval",
+            s(truth),
+            "--truth",
+            s(truth),
+            "--views",
+            "2",
+            "--env",
+            "sky",
+            "--env-n",
+            "16",
+            "--out",
+            s(&report),
+        ];
+        args.extend_from_slice(extra);
+        ok(&args);
+        let r = read_json(&report);
+        let e = r["relight"][0]["error"].as_f64().unwrap();
+        assert!(e < 1e-4, "{r}");
+        assert!(r["relight"][0]["pixels"].as_u64().unwrap() > 0, "{r}");
+        r
+    };
+    // The shared test capture was shaded per point; this one per pixel sample.
+    let points = capture().join("truth");
+    let cap = dir.path().join("samples-capture");
+    let mut args = vec!["synth", "--out", s(&cap), "--shading", "samples"];
+    args.extend_from_slice(TINY);
+    ok(&args);
+    let samples = cap.join("truth");
+    assert_eq!(score(&points, "a.json", &[])["shading"], "points");
+    assert_eq!(score(&samples, "b.json", &[])["shading"], "samples");
+    let told = ["--shading", "points"];
+    assert_eq!(score(&samples, "c.json", &told)["shading"], "points");
+    let told = ["--shading", "samples"];
+    assert_eq!(score(&points, "d.json", &told)["shading"], "samples");
+    let err = fails(&[
+        "eval",
+        s(&points),
+        "--truth",
+        s(&points),
+        "--shading",
+        "texels",
+    ]);
+    assert!(err.contains("texels"), "{err}");
+}
+
+#[test]
 fn eval_of_the_truth_is_exact_and_of_an_altered_result_is_not() {
     let dir = tempfile::tempdir().unwrap();
     let truth = capture().join("truth");

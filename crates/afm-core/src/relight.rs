@@ -21,7 +21,9 @@ use crate::integral::{Lighting, TraceBackend};
 use crate::mesh::Mesh;
 use crate::ndf::{TabulatedNdf, MIN_LAMBDA_RAD};
 use crate::points::{PointLayout, SurfacePoints};
-use crate::render::{render_image, shade_points, RenderedImage, ShadedSurface};
+use crate::render::{
+    render_image, render_shaded, shade_points, RenderedImage, ShadedSurface, Shading,
+};
 use crate::result::MaterialMaps;
 use crate::{Error, Result};
 
@@ -236,6 +238,29 @@ impl Relightable {
         object_to_world: Mat4,
         samples_per_axis: u32,
     ) -> Result<RenderedImage> {
+        self.render_with(
+            Shading::Points,
+            lighting,
+            backend,
+            camera,
+            object_to_world,
+            samples_per_axis,
+        )
+    }
+
+    /// [`Self::render`] with the given shading: [`Shading::Points`] shades every point
+    /// once and interpolates the radiance (fast; neighbouring points' highlights blend),
+    /// [`Shading::Samples`] shades every pixel sample with the interpolated maps, as a
+    /// renderer that reads them as textures does.
+    pub fn render_with(
+        &self,
+        shading: Shading,
+        lighting: &Lighting,
+        backend: &dyn TraceBackend,
+        camera: &Camera,
+        object_to_world: Mat4,
+        samples_per_axis: u32,
+    ) -> Result<RenderedImage> {
         let surface = ShadedSurface {
             mesh: &self.mesh,
             points: &self.points,
@@ -243,15 +268,27 @@ impl Relightable {
             material_of_point: &self.material_of_point,
             shading_normal_object: None,
         };
-        let radiance = shade_points(&surface, lighting, backend, camera, object_to_world)?;
-        let mut img = render_image(
-            &self.mesh,
-            &self.points,
-            &radiance,
-            camera,
-            object_to_world,
-            samples_per_axis,
-        )?;
+        let mut img = match shading {
+            Shading::Points => {
+                let radiance = shade_points(&surface, lighting, backend, camera, object_to_world)?;
+                render_image(
+                    &self.mesh,
+                    &self.points,
+                    &radiance,
+                    camera,
+                    object_to_world,
+                    samples_per_axis,
+                )?
+            }
+            Shading::Samples => render_shaded(
+                &surface,
+                lighting,
+                backend,
+                camera,
+                object_to_world,
+                samples_per_axis,
+            )?,
+        };
         for (r, &m) in img.radiance.iter_mut().zip(&img.mask) {
             if !m {
                 *r = Vec3::ZERO;
@@ -280,20 +317,31 @@ mod tests {
         let r = Relightable::from_maps(mesh, &maps).unwrap();
         let env = Lighting::new(CubeMap::constant(16, Vec3::splat(2.0)));
         let cam = Camera::look_at_pinhole(Vec3::new(0.0, 0.0, 5.0), Vec3::ZERO, 24, 24, 0.6);
-        let img = r
-            .render(&env, &crate::integral::Prefiltered, &cam, Mat4::IDENTITY, 1)
-            .unwrap();
-        let centre = img.radiance[12 * 24 + 12];
-        assert!(
-            (centre - Vec3::new(1.0, 0.5, 0.25)).abs().max_element() < 0.02,
-            "{centre}"
-        );
-        for (r, m) in img.radiance.iter().zip(&img.mask) {
-            if !m {
-                assert_eq!(*r, Vec3::ZERO);
+        // A Lambertian surface under constant radiance L reflects rho L everywhere it is
+        // seen, whichever way it is shaded.
+        for shading in [Shading::Points, Shading::Samples] {
+            let img = r
+                .render_with(
+                    shading,
+                    &env,
+                    &crate::integral::Prefiltered,
+                    &cam,
+                    Mat4::IDENTITY,
+                    1,
+                )
+                .unwrap();
+            for (px, m) in img.radiance.iter().zip(&img.mask) {
+                if *m {
+                    assert!(
+                        (*px - Vec3::new(1.0, 0.5, 0.25)).abs().max_element() < 0.02,
+                        "{shading:?}: {px}"
+                    );
+                } else {
+                    assert_eq!(*px, Vec3::ZERO);
+                }
             }
+            assert!(img.mask.iter().any(|m| !m) && img.mask.iter().any(|m| *m));
         }
-        assert!(img.mask.iter().any(|m| !m) && img.mask.iter().any(|m| *m));
     }
 
     #[test]

@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use afm_core::envmap::Procedural;
 use afm_core::eval::{albedo_error, image_error, ndf_error, novel_poses, Albedo, AlignedError};
 use afm_core::integral::Lighting;
+use afm_core::render::Shading;
 use anyhow::{bail, Context};
 use glam::Vec3;
 use serde_json::{json, Value};
@@ -52,6 +53,13 @@ pub struct EvalArgs {
     /// Samples per pixel axis (odd).
     #[arg(long, default_value_t = 1)]
     pub spp: u32,
+    /// How both are rendered: `points` shades each surface point and interpolates the
+    /// radiance (fast; neighbours' highlights blend), `samples` shades every pixel sample
+    /// with the interpolated maps (a continuous surface, as a renderer reading the maps as
+    /// textures sees it; tens of times slower), `capture` the shading the truth's capture
+    /// was rendered with (`points` when it does not say).
+    #[arg(long, default_value = "capture", value_parser = ["capture", "points", "samples"])]
+    pub shading: String,
     /// Trace backend: auto, cpu or gpu.
     #[arg(long, default_value = "auto")]
     pub backend: String,
@@ -137,6 +145,19 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         a.envs.clone()
     };
 
+    let shading = match a.shading.as_str() {
+        "samples" => Shading::Samples,
+        "points" => Shading::Points,
+        _ => match capture
+            .and_then(|c| c.truth.as_ref())
+            .and_then(|t| t.get("shading"))
+            .and_then(|s| s.as_str())
+        {
+            Some("samples") => Shading::Samples,
+            _ => Shading::Points,
+        },
+    };
+
     stages.start("relight");
     let bar = progress(envs.len() * poses.len() * 2, "relight");
     let mut rows = Vec::new();
@@ -146,9 +167,23 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         let mut t_imgs = Vec::new();
         let mut r_imgs = Vec::new();
         for pose in &poses {
-            t_imgs.push(truth_model.render(&lighting, trace.as_ref(), &camera, *pose, a.spp)?);
+            t_imgs.push(truth_model.render_with(
+                shading,
+                &lighting,
+                trace.as_ref(),
+                &camera,
+                *pose,
+                a.spp,
+            )?);
             bar.inc(1);
-            r_imgs.push(result_model.render(&lighting, trace.as_ref(), &camera, *pose, a.spp)?);
+            r_imgs.push(result_model.render_with(
+                shading,
+                &lighting,
+                trace.as_ref(),
+                &camera,
+                *pose,
+                a.spp,
+            )?);
             bar.inc(1);
         }
         let e = image_error(&t_imgs, &r_imgs)?;
@@ -244,6 +279,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     );
     println!("{:<28} {:>12}", "NDF (mean rel. L2)", fmt_err(ndf));
     println!("{:<28} {:>12}", "lighting", fmt_err(lighting));
+    println!("{:<28} {:>12}", "shading", shading.name());
     for n in &notes {
         println!("note: {n}");
     }
@@ -257,6 +293,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         "env_n": a.env_n,
         "env_scale": a.env_scale,
         "samples_per_axis": a.spp,
+        "shading": shading.name(),
         "backend": trace.name(),
         "relight": rows
             .iter()

@@ -434,6 +434,9 @@ impl LightingProblem {
                         _ => merged.push((t, v)),
                     }
                 }
+                // The bilinear taps repeat texels, so the merged row is often far shorter
+                // than the capacity it was given.
+                merged.shrink_to_fit();
                 merged
             })
             .collect();
@@ -442,8 +445,10 @@ impl LightingProblem {
         let total: usize = rows.iter().map(|r| r.len()).sum();
         let mut row_texel = Vec::with_capacity(total);
         let mut row_value = Vec::with_capacity(total);
-        for r in &rows {
-            for &(k, v) in r {
+        // Each row is freed once copied, so the row lists and the flat arrays never all
+        // live at once (the peak is two copies of the kernel, not three).
+        for r in rows {
+            for (k, v) in r {
                 row_texel.push(k);
                 row_value.push(v);
             }
@@ -460,7 +465,7 @@ impl LightingProblem {
         let mut fill = col_start.clone();
         let mut col_row = vec![0u32; total];
         let mut col_value = vec![0f32; total];
-        for i in 0..rows.len() {
+        for i in 0..row_start.len() - 1 {
             for e in row_start[i] as usize..row_start[i + 1] as usize {
                 let k = row_texel[e] as usize;
                 let slot = fill[k] as usize;

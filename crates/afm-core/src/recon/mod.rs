@@ -128,6 +128,14 @@ pub struct Params {
     /// points, their frames evenly thinned).
     pub lighting_points: usize,
     pub lighting_rows: usize,
+    /// Memory cap of the lighting solve: kernel entries per level (16 bytes each while
+    /// the kernel is built, 8 once solved, about the same again as its transpose). A
+    /// level whose kernel would exceed it (predicted as 4 times the previous level's, the
+    /// growth measured on every capture so far) solves on evenly thinned rows instead
+    /// (not in the paper). Spot's first lighting solve reached 210 M entries (5 GB) at
+    /// 128 texels per edge; the default 1e8 bounds the solve near 2.4 GB.
+    #[serde(default = "default_lighting_max_kernel_entries")]
+    pub lighting_max_kernel_entries: usize,
     /// Frame pairs per point the §4.1 solve uses at most (evenly thinned).
     pub ndf_pairs: usize,
     /// Joint intensity-domain refinement of NDF and diffuse albedo after each §4.1
@@ -246,6 +254,10 @@ pub struct Params {
     pub densify_observations: usize,
 }
 
+fn default_lighting_max_kernel_entries() -> usize {
+    100_000_000
+}
+
 fn default_footprint_scale() -> f32 {
     3.0
 }
@@ -279,6 +291,7 @@ impl Default for Params {
             walk: lighting::WalkParams::default(),
             lighting_points: 3000,
             lighting_rows: 12000,
+            lighting_max_kernel_entries: default_lighting_max_kernel_entries(),
             ndf_pairs: 96,
             refine: true,
             refine_sharpened: true,
@@ -912,9 +925,23 @@ impl<'a> Solver<'a> {
         let sigma = 0.5
             * percentile(materials.iter().map(|m| m.ndf.lambda_rad).collect(), 0.5)
                 .max(std::f32::consts::FRAC_PI_2 / n as f32);
+        let mut previous_entries: Option<usize> = None;
         loop {
             self.progress.stage(&format!("lighting {n}x{n}"), 1);
-            let mut problem = lighting::LightingProblem::new(n, obs.clone(), &materials);
+            // Kernels grow about 4 times per level; thin the rows where this level's
+            // would pass the memory cap.
+            let cap = self.params.lighting_max_kernel_entries.max(1);
+            let row_stride = match previous_entries {
+                Some(e) if 4 * e > cap => (4 * e).div_ceil(cap),
+                _ => 1,
+            };
+            let level_obs: Vec<lighting::LightingObservation> = if row_stride > 1 {
+                obs.iter().step_by(row_stride).cloned().collect()
+            } else {
+                obs.clone()
+            };
+            let mut problem = lighting::LightingProblem::new(n, level_obs, &materials);
+            previous_entries = Some(problem.entries() * row_stride);
             if self.params.walk.presolve_diffuse
                 && self.params.walk.presolve_method == lighting::Presolve::IrlsCg
             {
@@ -928,6 +955,11 @@ impl<'a> Solver<'a> {
                 "  lighting level {n}: {} rows, {} kernel entries, {} outer iterations, objective {:.4} -> {:.4}, {:.1}s",
                 st.rows, st.kernel_entries, st.outer_iterations, st.objective_before, st.objective_after, tl.elapsed().as_secs_f64()
             ));
+            if row_stride > 1 {
+                self.progress.message(&format!(
+                    "  lighting level {n}: rows thinned 1 in {row_stride} to keep the kernel under lighting_max_kernel_entries = {cap}"
+                ));
+            }
             stats.push(st);
             env = solved;
             if n >= finest {
@@ -1012,18 +1044,34 @@ impl<'a> Solver<'a> {
     /// Point `p`'s squared RGB residual and squared observation, summed over its valid
     /// frames, with material `m` under `env` (one point's share of eq. 5).
     fn point_residual(&self, env: &Lighting, p: usize, m: &Microfacet) -> (f64, f64) {
+        self.point_predictions(env, p, m).fold(
+            (0.0f64, 0.0f64),
+            |(r2, i2), (_, observed, model)| {
+                (
+                    r2 + (observed - model).length_squared() as f64,
+                    i2 + observed.length_squared() as f64,
+                )
+            },
+        )
+    }
+
+    /// The forward model against point `p`'s trace: `(frame, observed, model)` for every
+    /// valid frame, the model being eq. 3 for material `m` under `env`.
+    pub(crate) fn point_predictions<'s>(
+        &'s self,
+        env: &'s Lighting,
+        p: usize,
+        m: &'s Microfacet,
+    ) -> impl Iterator<Item = (usize, Vec3, Vec3)> + 's {
         let tr = self.traces;
-        let (mut r2, mut i2) = (0.0f64, 0.0f64);
-        for f in 0..tr.n_frames() {
+        (0..tr.n_frames()).filter_map(move |f| {
             let i = tr.index(p, f);
-            if !tr.valid[i] {
-                continue;
-            }
-            let l = Prefiltered::eval_one(env, m, tr.normal_world(p, f), tr.view_world(p, f));
-            r2 += (tr.radiance[i] - l).length_squared() as f64;
-            i2 += tr.radiance[i].length_squared() as f64;
-        }
-        (r2, i2)
+            tr.valid[i].then(|| {
+                let model =
+                    Prefiltered::eval_one(env, m, tr.normal_world(p, f), tr.view_world(p, f));
+                (f, tr.radiance[i], model)
+            })
+        })
     }
 
     /// §4.1's enhanced lighting `E_s`: the current lighting's luminance (at most

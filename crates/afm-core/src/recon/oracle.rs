@@ -262,7 +262,7 @@ pub fn residual_breakdown(
     truth: &MaterialMaps,
     label: &str,
 ) -> Vec<OracleRow> {
-    use crate::integral::{Lighting, Prefiltered};
+    use crate::integral::Lighting;
     use rayon::prelude::*;
     const COS_BINS: usize = 5;
     const PEAK_BINS: usize = 4;
@@ -301,20 +301,15 @@ pub fn residual_breakdown(
         .map(|p| {
             let mut acc = vec![[0.0f64; 4]; n_bins];
             let m = Solver::material(&ck.points[p], ck.iteration > 0);
-            let frames: Vec<usize> = (0..tr.n_frames())
+            let peak = (0..tr.n_frames())
                 .filter(|&f| tr.valid[tr.index(p, f)])
-                .collect();
-            let peak = frames
-                .iter()
-                .map(|&f| crate::cubemap::luminance(tr.radiance[tr.index(p, f)]))
+                .map(|f| crate::cubemap::luminance(tr.radiance[tr.index(p, f)]))
                 .fold(0.0f32, f32::max)
                 .max(1e-12);
             let t = tr.points.map_index[p] as usize;
             let (g, inside) = (group_of[t], interior(t));
-            for &f in &frames {
+            for (f, obs, model) in solver.point_predictions(&env, p, &m) {
                 let (n, v) = (tr.normal_world(p, f), tr.view_world(p, f));
-                let obs = tr.radiance[tr.index(p, f)];
-                let model = Prefiltered::eval_one(&env, &m, n, v);
                 let r = model - obs;
                 let lum = crate::cubemap::luminance(obs);
                 let e = [
