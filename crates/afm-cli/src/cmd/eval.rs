@@ -167,23 +167,12 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         let mut t_imgs = Vec::new();
         let mut r_imgs = Vec::new();
         for pose in &poses {
-            t_imgs.push(truth_model.render_with(
-                shading,
-                &lighting,
-                trace.as_ref(),
-                &camera,
-                *pose,
-                a.spp,
-            )?);
+            let render = |model: &afm_core::relight::Relightable| {
+                model.render_with(shading, &lighting, trace.as_ref(), &camera, *pose, a.spp)
+            };
+            t_imgs.push(render(&truth_model)?);
             bar.inc(1);
-            r_imgs.push(result_model.render_with(
-                shading,
-                &lighting,
-                trace.as_ref(),
-                &camera,
-                *pose,
-                a.spp,
-            )?);
+            r_imgs.push(render(&result_model)?);
             bar.inc(1);
         }
         let e = image_error(&t_imgs, &r_imgs)?;
