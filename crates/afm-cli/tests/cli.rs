@@ -372,6 +372,38 @@ fn eval_of_the_truth_is_exact_and_of_an_altered_result_is_not() {
         r["specular_albedo"]["error"].as_f64().unwrap() < 1e-4,
         "{r}"
     );
+
+    // The attribution: with the true albedos at one material's points that material's
+    // halved albedos are mended and the error falls; the true NDF changes nothing.
+    let report = dir.path().join("attributed.json");
+    let truth = capture().join("truth");
+    ok(&[
+        "eval",
+        s(&altered),
+        "--truth",
+        s(&truth),
+        "--views",
+        "3",
+        "--env",
+        "sky",
+        "--env-n",
+        "16",
+        "--attribute",
+        "--out",
+        s(&report),
+    ]);
+    let r = read_json(&report);
+    let base = r["relight"][0]["error"].as_f64().unwrap();
+    let rows = r["attribution"].as_array().unwrap();
+    // The two-cell patchwork holds all four materials.
+    assert_eq!(rows.len(), 4, "{r}");
+    let mut best = base;
+    for row in rows {
+        let ndf = row["with_true_ndf"].as_f64().unwrap();
+        assert!((ndf - base).abs() < 1e-9, "{row} against {base}");
+        best = best.min(row["with_true_albedos"].as_f64().unwrap());
+    }
+    assert!(best < 0.8 * base, "{r}");
 }
 
 #[test]

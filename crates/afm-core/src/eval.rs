@@ -131,6 +131,49 @@ pub fn albedo_error(
     Ok(aligned_error(pairs))
 }
 
+/// The part of a result [`with_truth_at`] replaces.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Part {
+    /// The tabulated NDF, its support and its fitted roughness.
+    Ndf,
+    /// Both albedos.
+    Albedos,
+}
+
+/// `result` with the truth's `part` at `points` (those valid in both), to attribute a
+/// result's relit error to one material and one part of the model: the error that is
+/// left once that part is right. The truth's albedos are brought into the result's units
+/// by `truth_to_result` per channel (the result's global scale, see the module docs).
+pub fn with_truth_at(
+    result: &MaterialMaps,
+    truth: &MaterialMaps,
+    points: &[usize],
+    part: Part,
+    truth_to_result: [f32; 3],
+) -> Result<MaterialMaps> {
+    check_layouts(truth, result)?;
+    let mut out = result.clone();
+    for &t in points {
+        if t >= truth.len() || !(truth.valid[t] && result.valid[t]) {
+            continue;
+        }
+        match part {
+            Part::Ndf => {
+                out.ndf[t] = truth.ndf[t];
+                out.ndf_lambda_rad[t] = truth.ndf_lambda_rad[t];
+                out.roughness[t] = truth.roughness[t];
+            }
+            Part::Albedos => {
+                for c in 0..3 {
+                    out.diffuse_albedo[t][c] = truth.diffuse_albedo[t][c] * truth_to_result[c];
+                    out.specular_albedo[t][c] = truth.specular_albedo[t][c] * truth_to_result[c];
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
 /// Points of the common `theta_h` grid of [`ndf_error`].
 pub const NDF_GRID: usize = 64;
 
@@ -248,6 +291,46 @@ mod tests {
         let e2 = aligned_error(t.iter().copied().zip(r2.iter().copied())).unwrap();
         assert!(e2.error > 0.1, "{e2:?}");
         assert!(aligned_error(std::iter::empty()).is_none());
+    }
+
+    #[test]
+    fn with_truth_at_replaces_one_part_at_the_given_points_only() {
+        let layout = PointLayout::Vertices { count: 3 };
+        let lobe = |alpha: f32, rho: f32| {
+            let mut m = MaterialMaps::new(layout);
+            let ndf = crate::ndf::TabulatedNdf::ggx(alpha);
+            for t in 0..3 {
+                m.valid[t] = true;
+                m.diffuse_albedo[t] = [rho, 0.5 * rho, 0.25 * rho];
+                m.specular_albedo[t] = [2.0 * rho; 3];
+                m.ndf[t] = ndf.samples;
+                m.ndf_lambda_rad[t] = ndf.lambda_rad;
+                m.roughness[t] = [alpha, alpha];
+            }
+            m
+        };
+        let truth = lobe(0.1, 1.0);
+        // The result: a wider lobe, in units half the truth's.
+        let mut result = lobe(0.3, 0.5);
+        result.valid[2] = false;
+        let ndf = with_truth_at(&result, &truth, &[0, 2], Part::Ndf, [0.5; 3]).unwrap();
+        assert_eq!(ndf.ndf[0], truth.ndf[0]);
+        assert_eq!(ndf.ndf_lambda_rad[0], truth.ndf_lambda_rad[0]);
+        assert_eq!(ndf.diffuse_albedo[0], result.diffuse_albedo[0]);
+        assert_eq!(ndf.ndf[1], result.ndf[1], "point 1 was not named");
+        assert_eq!(
+            ndf.ndf[2], result.ndf[2],
+            "point 2 is not valid in the result"
+        );
+        let alb = with_truth_at(&result, &truth, &[0, 1, 2], Part::Albedos, [0.5; 3]).unwrap();
+        // The albedos are the truth's in the result's units, so they equal the result's.
+        assert_eq!(alb.diffuse_albedo[1], result.diffuse_albedo[1]);
+        assert_eq!(alb.specular_albedo[0], result.specular_albedo[0]);
+        assert_eq!(alb.ndf[0], result.ndf[0]);
+        let scaled = with_truth_at(&result, &truth, &[0], Part::Albedos, [2.0; 3]).unwrap();
+        assert_eq!(scaled.specular_albedo[0], [4.0; 3]);
+        let other = MaterialMaps::new(PointLayout::Vertices { count: 2 });
+        assert!(with_truth_at(&result, &other, &[0], Part::Ndf, [1.0; 3]).is_err());
     }
 
     #[test]

@@ -60,6 +60,12 @@ pub struct EvalArgs {
     /// was rendered with (`points` when it does not say).
     #[arg(long, default_value = "capture", value_parser = ["capture", "points", "samples"])]
     pub shading: String,
+    /// Also attribute the relit error: for every truth material (at most 8) and each of
+    /// the NDF and the albedos, the relit error left when the result takes the truth's
+    /// values of that part at that material's points (the truth's albedos brought into
+    /// the result's units). The largest drop names what to fix first.
+    #[arg(long)]
+    pub attribute: bool,
     /// Trace backend: auto, cpu or gpu.
     #[arg(long, default_value = "auto")]
     pub backend: String,
@@ -161,6 +167,8 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     stages.start("relight");
     let bar = progress(envs.len() * poses.len() * 2, "relight");
     let mut rows = Vec::new();
+    // Per environment its lighting and the truth's images, kept for the attribution.
+    let mut truth_views: Vec<(Lighting, Vec<afm_core::render::RenderedImage>)> = Vec::new();
     for name in &envs {
         let (spec, cube) = load_env(name, a.env_n, a.env_scale)?;
         let lighting = Lighting::new(cube);
@@ -191,6 +199,9 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
             )?;
         }
         rows.push((spec.label(), e));
+        if a.attribute {
+            truth_views.push((lighting, t_imgs));
+        }
     }
     bar.finish_and_clear();
 
@@ -238,6 +249,23 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         _ => None,
     };
 
+    let attribution = if a.attribute {
+        stages.start("attribute");
+        attribute(
+            &truth.maps,
+            &result.maps,
+            &result_model.mesh,
+            specular.or(diffuse),
+            &truth_views,
+            |model, lighting, pose| {
+                model.render_with(shading, lighting, trace.as_ref(), &camera, pose, a.spp)
+            },
+            &poses,
+        )?
+    } else {
+        Vec::new()
+    };
+
     let relit: Vec<f64> = rows
         .iter()
         .filter_map(|(_, e)| e.map(|e| e.error))
@@ -269,6 +297,22 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     println!("{:<28} {:>12}", "NDF (mean rel. L2)", fmt_err(ndf));
     println!("{:<28} {:>12}", "lighting", fmt_err(lighting));
     println!("{:<28} {:>12}", "shading", shading.name());
+    if !attribution.is_empty() {
+        println!("relit error with the truth's part at one truth material's points:");
+        println!(
+            "{:<52} {:>7} {:>9} {:>9}",
+            "truth material", "points", "NDF", "albedos"
+        );
+        for r in &attribution {
+            println!(
+                "{:<52} {:>7} {:>9} {:>9}",
+                r.label,
+                r.points,
+                fmt_err(r.ndf),
+                fmt_err(r.albedos)
+            );
+        }
+    }
     for n in &notes {
         println!("note: {n}");
     }
@@ -300,6 +344,15 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         "specular_albedo": aligned_json(&specular),
         "ndf": ndf,
         "lighting": lighting,
+        "attribution": attribution
+            .iter()
+            .map(|r| json!({
+                "material": r.label,
+                "points": r.points,
+                "with_true_ndf": r.ndf,
+                "with_true_albedos": r.albedos,
+            }))
+            .collect::<Vec<_>>(),
         "notes": notes,
         "seconds": stages.seconds_json(),
     });
@@ -309,6 +362,81 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     }
     println!("seconds: {}", stages.summary());
     Ok(())
+}
+
+/// One truth material's row of the attribution: the mean relit error over the
+/// environments with the truth's NDF, and with the truth's albedos, at its points.
+struct Attribution {
+    label: String,
+    points: usize,
+    ndf: Option<f64>,
+    albedos: Option<f64>,
+}
+
+/// The attribution table of `afm eval --attribute` (see [`EvalArgs::attribute`]).
+/// `alignment` maps the result's albedos onto the truth's (its scales are inverted to
+/// bring the truth into the result's units).
+#[allow(clippy::too_many_arguments)]
+fn attribute(
+    truth: &afm_core::result::MaterialMaps,
+    result: &afm_core::result::MaterialMaps,
+    mesh: &afm_core::mesh::Mesh,
+    alignment: Option<AlignedError>,
+    views: &[(Lighting, Vec<afm_core::render::RenderedImage>)],
+    render: impl Fn(
+        &afm_core::relight::Relightable,
+        &Lighting,
+        glam::Mat4,
+    ) -> afm_core::Result<afm_core::render::RenderedImage>,
+    poses: &[glam::Mat4],
+) -> anyhow::Result<Vec<Attribution>> {
+    use afm_core::eval::{with_truth_at, Part};
+    let truth_to_result = alignment
+        .map(|e| {
+            e.scale
+                .map(|s| if s > 0.0 { (1.0 / s) as f32 } else { 1.0 })
+        })
+        .unwrap_or([1.0; 3]);
+    let groups = afm_core::recon::oracle::material_groups(truth, Some(result));
+    let bar = progress(groups.len() * 2 * views.len() * poses.len(), "attribute");
+    let mut out = Vec::new();
+    for members in &groups {
+        let t = members[0];
+        let [d, s] = [truth.diffuse_albedo[t], truth.specular_albedo[t]];
+        let mut label = format!("rho_d {:.2},{:.2},{:.2}", d[0], d[1], d[2]);
+        if s != [0.0; 3] {
+            label += &format!(
+                " rho_s {:.2},{:.2},{:.2} GGX {:.3}",
+                s[0], s[1], s[2], truth.roughness[t][0]
+            );
+        }
+        let score = |part: Part| -> anyhow::Result<Option<f64>> {
+            let maps = with_truth_at(result, truth, members, part, truth_to_result)?;
+            let model = afm_core::relight::Relightable::from_maps(mesh.clone(), &maps)?;
+            let mut errors = Vec::new();
+            for (lighting, t_imgs) in views {
+                let mut r_imgs = Vec::new();
+                for pose in poses {
+                    r_imgs.push(render(&model, lighting, *pose)?);
+                    bar.inc(1);
+                }
+                if let Some(e) = image_error(t_imgs, &r_imgs)? {
+                    errors.push(e.error);
+                }
+            }
+            Ok((!errors.is_empty()).then(|| errors.iter().sum::<f64>() / errors.len() as f64))
+        };
+        let ndf = score(Part::Ndf)?;
+        let albedos = score(Part::Albedos)?;
+        out.push(Attribution {
+            label,
+            points: members.len(),
+            ndf,
+            albedos,
+        });
+    }
+    bar.finish_and_clear();
+    Ok(out)
 }
 
 fn write_report(path: &Path, report: &Value) -> anyhow::Result<()> {

@@ -128,12 +128,12 @@ pub struct Params {
     /// points, their frames evenly thinned).
     pub lighting_points: usize,
     pub lighting_rows: usize,
-    /// Memory cap of the lighting solve: kernel entries per level (16 bytes each while
-    /// the kernel is built, 8 once solved, about the same again as its transpose). A
-    /// level whose kernel would exceed it (predicted as 4 times the previous level's, the
-    /// growth measured on every capture so far) solves on evenly thinned rows instead
-    /// (not in the paper). Spot's first lighting solve reached 210 M entries (5 GB) at
-    /// 128 texels per edge; the default 1e8 bounds the solve near 2.4 GB.
+    /// Memory cap of the lighting solve: kernel entries per level (16 bytes each, the
+    /// rows and their transpose). A level whose kernel would exceed it (predicted as 4
+    /// times the previous level's, the growth measured on every capture so far) solves on
+    /// evenly thinned rows instead (not in the paper). Spot's first lighting solve reached
+    /// 210 M entries (5 GB peak) at 128 texels per edge; the default 1e8 bounds a level
+    /// near 1.6 GB.
     #[serde(default = "default_lighting_max_kernel_entries")]
     pub lighting_max_kernel_entries: usize,
     /// Frame pairs per point the §4.1 solve uses at most (evenly thinned).
