@@ -120,8 +120,16 @@ pub struct Params {
     /// lighting halts at 8 texels per edge anyway) and raised the demo's relit error from
     /// 19.1% to 19.5%.
     pub lighting_warm_start: bool,
-    /// Finest level used for edge detection and the NDF design.
+    /// Finest level used for edge detection and the NDF design of §4.1. 64 (with the
+    /// refinement's `E_s` at 64 too) lowered the 32x32-point `studio.exr` patchwork's relit
+    /// error from 13.1% to 11.9% but left the 128x128 capture at 18.9% (18.8%) and
+    /// took 1.7 times as long, so 32.
     pub edge_max_n: usize,
+    /// Finest level of the enhanced lighting `E_s` the refinement integrates (not in
+    /// the paper). Its lobes are fitted in the intensity domain, where the lighting's
+    /// resolution shows directly in the NDF's core.
+    #[serde(default = "default_refine_max_n")]
+    pub refine_max_n: usize,
     /// Algorithm 1 and eq. 16.
     pub walk: lighting::WalkParams,
     /// Points and observation rows used by the lighting solve (the highest-weighted
@@ -254,6 +262,10 @@ pub struct Params {
     pub densify_observations: usize,
 }
 
+fn default_refine_max_n() -> usize {
+    32
+}
+
 fn default_lighting_max_kernel_entries() -> usize {
     100_000_000
 }
@@ -288,6 +300,7 @@ impl Default for Params {
             lighting_warm_start: false,
             bandwidth_from_core: true,
             edge_max_n: 32,
+            refine_max_n: default_refine_max_n(),
             walk: lighting::WalkParams::default(),
             lighting_points: 3000,
             lighting_rows: 12000,
@@ -1075,10 +1088,10 @@ impl<'a> Solver<'a> {
     }
 
     /// §4.1's enhanced lighting `E_s`: the current lighting's luminance (at most
-    /// `edge_max_n` texels per edge) blurred and shock-filtered; and the filter's steps.
-    fn enhanced_lighting(&self, ck: &Checkpoint) -> (CubeMap, usize) {
+    /// `max_n` texels per edge) blurred and shock-filtered; and the filter's steps.
+    fn enhanced_lighting(&self, ck: &Checkpoint, max_n: usize) -> (CubeMap, usize) {
         let env = Self::lighting_map(ck);
-        let ng = env.n.min(self.params.edge_max_n);
+        let ng = env.n.min(max_n);
         let lum = edges::luminance_map(&env.resampled(ng));
         edges::enhance(
             &lum,
@@ -1088,12 +1101,27 @@ impl<'a> Solver<'a> {
         )
     }
 
+    /// What the refinement's lobes integrate: `None` (the current lighting) unless
+    /// `refine_sharpened`, else `E_s` at `refine_max_n` texels per edge (`enhanced`, the
+    /// one §4.1 used, where that is its level).
+    pub fn refinement_lighting(&self, ck: &Checkpoint, enhanced: &CubeMap) -> Option<CubeMap> {
+        if !self.params.refine_sharpened {
+            return None;
+        }
+        let n = Self::lighting_map(ck).n.min(self.params.refine_max_n);
+        Some(if n == enhanced.n {
+            enhanced.clone()
+        } else {
+            self.enhanced_lighting(ck, n).0
+        })
+    }
+
     /// §4.1 for every point: edges of the current lighting, then the NNLS solves. Returns
     /// the edge map and the enhanced (blurred, shock-filtered) luminance `E_s`.
     pub fn ndf_stage(&self, ck: &mut Checkpoint, stats: &mut IterationStats) -> (CubeMap, CubeMap) {
         let tr = self.traces;
         let nf = tr.n_frames();
-        let (enhanced, steps) = self.enhanced_lighting(ck);
+        let (enhanced, steps) = self.enhanced_lighting(ck, self.params.edge_max_n);
         let ng = enhanced.n;
         stats.shock_steps = steps;
         let geo = CubeGeometry::new(ng);
@@ -1554,8 +1582,8 @@ impl<'a> Solver<'a> {
         let (edges, enhanced) = self.ndf_stage(ck, &mut stats);
         if self.params.refine {
             let tr = Instant::now();
-            let sharp = self.params.refine_sharpened.then_some(&enhanced);
-            self.refine_stage(ck, sharp);
+            let sharp = self.refinement_lighting(ck, &enhanced);
+            self.refine_stage(ck, sharp.as_ref());
             self.progress.message(&format!(
                 "  NDF: eq. 10 {:.1}s, refinement {:.1}s",
                 tr.duration_since(t).as_secs_f64(),
@@ -1706,9 +1734,11 @@ impl<'a> Solver<'a> {
         if refined > 0 {
             let start = ck.points.clone();
             let t = Instant::now();
-            let (enhanced, _) = self.enhanced_lighting(&ck);
-            let sharp = self.params.refine_sharpened.then_some(&enhanced);
-            self.refine_stage_only(&mut ck, sharp, Some(&refine));
+            let sharp = self
+                .params
+                .refine_sharpened
+                .then(|| self.enhanced_lighting(&ck, self.params.refine_max_n).0);
+            self.refine_stage_only(&mut ck, sharp.as_ref(), Some(&refine));
             ndf_s = t.elapsed().as_secs_f64();
             let t = Instant::now();
             let r_new = self.albedo_stage_only(&mut ck, Some(&refine), cap);

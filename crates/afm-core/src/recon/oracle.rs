@@ -444,7 +444,8 @@ pub fn run(
             stats.points_with_edges as f64,
         );
         push_material_errors(&mut rows, e, truth, &solver.maps_of(&ck));
-        solver.refine_stage(&mut ck, solver.params.refine_sharpened.then_some(&enhanced));
+        let sharp = solver.refinement_lighting(&ck, &enhanced);
+        solver.refine_stage(&mut ck, sharp.as_ref());
         let e = "NDF + refine | true lighting";
         push_material_errors(&mut rows, e, truth, &solver.maps_of(&ck));
         solver.albedo_stage(&mut ck);
