@@ -249,7 +249,13 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         _ => None,
     };
 
-    let attribution = if a.attribute {
+    let attribution = if a.attribute && truth.maps.layout != result.maps.layout {
+        notes.push(format!(
+            "attribution: the result's points {:?} differ from the truth's {:?}",
+            result.maps.layout, truth.maps.layout
+        ));
+        Vec::new()
+    } else if a.attribute {
         stages.start("attribute");
         attribute(
             &truth.maps,

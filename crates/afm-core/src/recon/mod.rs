@@ -127,8 +127,13 @@ pub struct Params {
     pub edge_max_n: usize,
     /// Finest level of the enhanced lighting `E_s` the refinement integrates (not in
     /// the paper). Its lobes are fitted in the intensity domain, where the lighting's
-    /// resolution shows directly in the NDF's core.
-    #[serde(default = "default_refine_max_n")]
+    /// resolution shows directly in the NDF's core: at 32 texels per edge (`edge_max_n`,
+    /// as before) the sharp glossy material (GGX 0.05) of the 128x128
+    /// `studio.exr` patchwork came out 1.45 times too wide, at 64 0.98 times, and the
+    /// relit error fell from 18.8% to 17.4% (the 32x32 capture: 13.1% to 11.4%). The
+    /// design costs the same (`E_s` is sampled at every level it needs anyway), but more
+    /// densified points refine: 256x256 points took 585 s instead of 551 s.
+    #[serde(default = "refine_max_n_before_the_key")]
     pub refine_max_n: usize,
     /// Algorithm 1 and eq. 16.
     pub walk: lighting::WalkParams,
@@ -142,7 +147,7 @@ pub struct Params {
     /// evenly thinned rows instead (not in the paper). Spot's first lighting solve reached
     /// 210 M entries (5 GB peak) at 128 texels per edge; the default 1e8 bounds a level
     /// near 1.6 GB.
-    #[serde(default = "default_lighting_max_kernel_entries")]
+    #[serde(default = "no_kernel_cap")]
     pub lighting_max_kernel_entries: usize,
     /// Frame pairs per point the §4.1 solve uses at most (evenly thinned).
     pub ndf_pairs: usize,
@@ -180,7 +185,9 @@ pub struct Params {
     /// under a step edge (384 px), 0.1 lowers the NDF error from 29% to 15% and the relit
     /// error from 4.2% to 2.6%, but in the whole pipeline it gained nothing measurable
     /// (the demo 13.7% -> 15.6%, the Beckmann 0.15 sphere 2.5% -> 2.4%, the diffuse-only
-    /// patchwork 4.9% -> 4.8%).
+    /// patchwork 4.9% -> 4.8%), and on the 128x128 `studio.exr` patchwork it
+    /// doubled the relit error (18.8% -> 36.8%; specular albedo error 15% -> 25%): it
+    /// flattens the cores the data leave least determined.
     pub refine_smoothness: f32,
     /// Start from a Lambertian fit ([`init::fit_diffuse`]) instead of the paper's
     /// `rho_d = 0` (not in the paper): the first NDFs, the relative specular albedos and
@@ -262,12 +269,15 @@ pub struct Params {
     pub densify_observations: usize,
 }
 
-fn default_refine_max_n() -> usize {
+/// What a checkpoint written before `refine_max_n` existed ran with (`edge_max_n`'s 32),
+/// so resuming it under the new default is refused as a change of parameters.
+fn refine_max_n_before_the_key() -> usize {
     32
 }
 
-fn default_lighting_max_kernel_entries() -> usize {
-    100_000_000
+/// What a checkpoint written before the kernel cap existed ran with: no cap.
+fn no_kernel_cap() -> usize {
+    usize::MAX
 }
 
 fn default_footprint_scale() -> f32 {
@@ -300,11 +310,11 @@ impl Default for Params {
             lighting_warm_start: false,
             bandwidth_from_core: true,
             edge_max_n: 32,
-            refine_max_n: default_refine_max_n(),
+            refine_max_n: 64,
             walk: lighting::WalkParams::default(),
             lighting_points: 3000,
             lighting_rows: 12000,
-            lighting_max_kernel_entries: default_lighting_max_kernel_entries(),
+            lighting_max_kernel_entries: 100_000_000,
             ndf_pairs: 96,
             refine: true,
             refine_sharpened: true,
