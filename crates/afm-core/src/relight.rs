@@ -345,6 +345,50 @@ mod tests {
     }
 
     #[test]
+    fn the_two_shadings_differ_on_a_glossy_sphere_and_cover_the_same_pixels() {
+        // Per point, a sharp lobe is evaluated at the points' normals and the radiance
+        // interpolated; per sample, at the interpolated normal. Under a studio map the two
+        // must differ, or `Shading::Samples` is not what renders.
+        let mesh = Mesh::uv_sphere(1.0, 16, 32);
+        let layout = PointLayout::Uv {
+            width: 16,
+            height: 8,
+        };
+        let ndf = TabulatedNdf::ggx(0.05);
+        let mut maps = MaterialMaps::new(layout);
+        for t in 0..maps.len() {
+            maps.valid[t] = true;
+            maps.diffuse_albedo[t] = [0.1; 3];
+            maps.specular_albedo[t] = [3.0; 3];
+            maps.ndf[t] = ndf.samples;
+            maps.ndf_lambda_rad[t] = ndf.lambda_rad;
+        }
+        let r = Relightable::from_maps(mesh, &maps).unwrap();
+        let env = Lighting::new(Procedural::Studio.to_cubemap(32));
+        let cam = Camera::look_at_pinhole(Vec3::new(0.0, 0.0, 5.0), Vec3::ZERO, 32, 32, 0.6);
+        let render = |shading| {
+            r.render_with(
+                shading,
+                &env,
+                &crate::integral::Prefiltered,
+                &cam,
+                Mat4::IDENTITY,
+                1,
+            )
+            .unwrap()
+        };
+        let (points, samples) = (render(Shading::Points), render(Shading::Samples));
+        assert_eq!(points.mask, samples.mask);
+        let (mut diff, mut norm) = (0.0f64, 0.0f64);
+        for (a, b) in points.radiance.iter().zip(&samples.radiance) {
+            diff += (*a - *b).length_squared() as f64;
+            norm += a.length_squared() as f64;
+        }
+        assert!(norm > 0.0);
+        assert!((diff / norm).sqrt() > 0.01, "{}", (diff / norm).sqrt());
+    }
+
+    #[test]
     fn env_spec_parses_names_and_rejects_bad_sizes() {
         assert!(matches!(EnvSpec::parse("studio"), EnvSpec::Procedural(_)));
         assert!(matches!(EnvSpec::parse("x/y.exr"), EnvSpec::File(_)));
