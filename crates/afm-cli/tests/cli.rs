@@ -398,12 +398,21 @@ fn eval_of_the_truth_is_exact_and_of_an_altered_result_is_not() {
     // The two-cell patchwork holds all four materials.
     assert_eq!(rows.len(), 4, "{r}");
     let mut best = base;
+    let mut albedo_rows = Vec::new();
     for row in rows {
         let ndf = row["with_true_ndf"].as_f64().unwrap();
         assert!((ndf - base).abs() < 1e-9, "{row} against {base}");
-        best = best.min(row["with_true_albedos"].as_f64().unwrap());
+        let alb = row["with_true_albedos"].as_f64().unwrap();
+        albedo_rows.push(alb);
+        best = best.min(alb);
     }
     assert!(best < 0.8 * base, "{r}");
+    // Each row mends its own material's points only: were the truth's albedos put at every
+    // point, the four rows would be one and the same error. (A row need not fall below
+    // the base: the dark metal's halved diffuse albedos hardly show, and mending them moves
+    // the scale alignment a little.)
+    let spread = albedo_rows.iter().cloned().fold(0.0, f64::max) - best;
+    assert!(spread > 0.01 * base, "{albedo_rows:?}");
 }
 
 #[test]
