@@ -302,34 +302,42 @@ impl Relightable {
 mod tests {
     use super::*;
 
-    #[test]
-    fn lambertian_sphere_under_constant_light_renders_albedo_and_black_outside() {
-        let mesh = Mesh::uv_sphere(1.0, 16, 32);
-        let layout = PointLayout::Uv {
-            width: 32,
-            height: 16,
-        };
-        let mut maps = MaterialMaps::new(layout);
+    /// A unit UV sphere whose `width x height` points all hold `set`'s material, rendered
+    /// from +Z at `px x px` under `env` with `shading`.
+    fn render_sphere(
+        width: u32,
+        height: u32,
+        set: impl Fn(&mut MaterialMaps, usize),
+        env: &Lighting,
+        px: u32,
+        shading: Shading,
+    ) -> RenderedImage {
+        let mut maps = MaterialMaps::new(PointLayout::Uv { width, height });
         for t in 0..maps.len() {
             maps.valid[t] = true;
-            maps.diffuse_albedo[t] = [0.5, 0.25, 0.125];
+            set(&mut maps, t);
         }
-        let r = Relightable::from_maps(mesh, &maps).unwrap();
+        let r = Relightable::from_maps(Mesh::uv_sphere(1.0, 16, 32), &maps).unwrap();
+        let cam = Camera::look_at_pinhole(Vec3::new(0.0, 0.0, 5.0), Vec3::ZERO, px, px, 0.6);
+        r.render_with(
+            shading,
+            env,
+            &crate::integral::Prefiltered,
+            &cam,
+            Mat4::IDENTITY,
+            1,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn lambertian_sphere_under_constant_light_renders_albedo_and_black_outside() {
         let env = Lighting::new(CubeMap::constant(16, Vec3::splat(2.0)));
-        let cam = Camera::look_at_pinhole(Vec3::new(0.0, 0.0, 5.0), Vec3::ZERO, 24, 24, 0.6);
+        let set = |m: &mut MaterialMaps, t: usize| m.diffuse_albedo[t] = [0.5, 0.25, 0.125];
         // A Lambertian surface under constant radiance L reflects rho L everywhere it is
         // seen, whichever way it is shaded.
         for shading in [Shading::Points, Shading::Samples] {
-            let img = r
-                .render_with(
-                    shading,
-                    &env,
-                    &crate::integral::Prefiltered,
-                    &cam,
-                    Mat4::IDENTITY,
-                    1,
-                )
-                .unwrap();
+            let img = render_sphere(32, 16, set, &env, 24, shading);
             for (px, m) in img.radiance.iter().zip(&img.mask) {
                 if *m {
                     assert!(
@@ -349,34 +357,15 @@ mod tests {
         // Per point, a sharp lobe is evaluated at the points' normals and the radiance
         // interpolated; per sample, at the interpolated normal. Under a studio map the two
         // must differ, or `Shading::Samples` is not what renders.
-        let mesh = Mesh::uv_sphere(1.0, 16, 32);
-        let layout = PointLayout::Uv {
-            width: 16,
-            height: 8,
-        };
         let ndf = TabulatedNdf::ggx(0.05);
-        let mut maps = MaterialMaps::new(layout);
-        for t in 0..maps.len() {
-            maps.valid[t] = true;
-            maps.diffuse_albedo[t] = [0.1; 3];
-            maps.specular_albedo[t] = [3.0; 3];
-            maps.ndf[t] = ndf.samples;
-            maps.ndf_lambda_rad[t] = ndf.lambda_rad;
-        }
-        let r = Relightable::from_maps(mesh, &maps).unwrap();
-        let env = Lighting::new(Procedural::Studio.to_cubemap(32));
-        let cam = Camera::look_at_pinhole(Vec3::new(0.0, 0.0, 5.0), Vec3::ZERO, 32, 32, 0.6);
-        let render = |shading| {
-            r.render_with(
-                shading,
-                &env,
-                &crate::integral::Prefiltered,
-                &cam,
-                Mat4::IDENTITY,
-                1,
-            )
-            .unwrap()
+        let set = |m: &mut MaterialMaps, t: usize| {
+            m.diffuse_albedo[t] = [0.1; 3];
+            m.specular_albedo[t] = [3.0; 3];
+            m.ndf[t] = ndf.samples;
+            m.ndf_lambda_rad[t] = ndf.lambda_rad;
         };
+        let env = Lighting::new(Procedural::Studio.to_cubemap(32));
+        let render = |shading| render_sphere(16, 8, set, &env, 32, shading);
         let (points, samples) = (render(Shading::Points), render(Shading::Samples));
         assert_eq!(points.mask, samples.mask);
         let (mut diff, mut norm) = (0.0f64, 0.0f64);
