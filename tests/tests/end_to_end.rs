@@ -449,3 +449,64 @@ fn the_residual_breakdown_finds_a_material_whose_data_is_ten_percent_brighter() 
         .sum();
     assert!((shares - 1.0).abs() < 1e-9, "{shares}");
 }
+
+#[test]
+fn an_initialisation_given_the_true_diffuse_part_keeps_its_albedos_up_to_one_scale() {
+    // The oracle's `init-true-diffuse` start: the truth's diffuse albedos and its
+    // lighting's diffuse shading replace the Lambertian fit, and must reach the
+    // checkpoint unchanged but for the one scale per channel that carries them onto the
+    // solved lighting's units.
+    let (_mesh, points, traces, truth, _camera) = small_capture();
+    let maps = afm_core::synth::truth_maps(&points, &truth);
+    let env = Procedural::Studio.to_cubemap(32);
+    let solver = Solver::new(&traces, params(), &NoProgress);
+    let truth_ck = afm_core::recon::oracle::truth_checkpoint(&solver, &maps, &env);
+    let rho: Vec<Vec3> = truth_ck
+        .points
+        .iter()
+        .map(|p| Vec3::from_array(p.rho_d))
+        .collect();
+    let given = afm_core::recon::init::DiffuseFit::of_lighting(&rho, &env).unwrap();
+    let ck = solver.initialise_with(Some(given)).unwrap();
+    let mut checked = 0;
+    for c in 0..3 {
+        let ratios: Vec<f32> = ck
+            .points
+            .iter()
+            .zip(&rho)
+            .filter(|(p, r)| p.seen && r[c] > 0.05)
+            .map(|(p, r)| p.rho_d[c] / r[c])
+            .collect();
+        let first = ratios[0];
+        assert!(
+            first.is_finite() && first > 0.0,
+            "channel {c}: scale {first}"
+        );
+        for r in &ratios {
+            assert!(
+                ((r - first) / first).abs() < 1e-4,
+                "channel {c}: {r} vs {first}"
+            );
+        }
+        checked += ratios.len();
+    }
+    assert!(checked > 100, "only {checked} albedos checked");
+    // The fitted start is another split: its albedos are not the truth's up to a scale.
+    let fitted = solver.initialise().unwrap();
+    let spread = |ck: &afm_core::recon::Checkpoint| {
+        let r: Vec<f32> = ck
+            .points
+            .iter()
+            .zip(&rho)
+            .filter(|(p, r)| p.seen && r[0] > 0.05)
+            .map(|(p, r)| p.rho_d[0] / r[0])
+            .collect();
+        let mean = r.iter().sum::<f32>() / r.len() as f32;
+        (r.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / r.len() as f32).sqrt() / mean
+    };
+    assert!(
+        spread(&fitted) > 100.0 * spread(&ck).max(1e-7),
+        "{}",
+        spread(&fitted)
+    );
+}

@@ -1051,7 +1051,7 @@ fn oracle_refuses_an_unknown_experiment_before_reading_anything() {
     ]);
     assert!(err.contains("--only refin"), "{err}");
     assert!(
-        err.contains("albedo, ndf, refine, lighting, alternate, init"),
+        err.contains("albedo, ndf, refine, lighting, alternate, init, init-true-diffuse"),
         "{err}"
     );
 }

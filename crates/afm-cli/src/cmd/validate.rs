@@ -57,8 +57,8 @@ pub struct OracleArgs {
     /// Surface points: `WxH` (must match the truth's) or `vertices`.
     #[arg(long, default_value = "32x32")]
     pub points: String,
-    /// Only these experiments (comma separated: albedo, ndf, refine, lighting, alternate, init); the
-    /// forward model at the truth is always scored.
+    /// Only these experiments (comma separated: albedo, ndf, refine, lighting, alternate, init,
+    /// init-true-diffuse); the forward model at the truth is always scored.
     #[arg(long, value_delimiter = ',')]
     pub only: Vec<String>,
     /// A JSON file of `Params` overrides.

@@ -259,17 +259,7 @@ impl DiffuseFit {
     /// least-squares match of `S` to the order-2 projection of `Irr(env) / pi`. `None`
     /// where `env` has no such component.
     pub fn scale_to(&self, env: &CubeMap) -> Option<Vec3> {
-        let geo = CubeGeometry::new(env.n);
-        let mut proj = [[0.0f64; SH_COUNT]; 3];
-        for (k, d) in geo.direction.iter().enumerate() {
-            let y = sh9(*d);
-            let v = env.data[k] * geo.solid_angle_sr[k];
-            for c in 0..3 {
-                for j in 0..SH_COUNT {
-                    proj[c][j] += (v[c] * y[j]) as f64;
-                }
-            }
-        }
+        let proj = sh_projection(env);
         let mut k = [0.0f32; 3];
         for c in 0..3 {
             let (mut num, mut den) = (0.0f64, 0.0f64);
@@ -285,6 +275,47 @@ impl DiffuseFit {
         }
         Some(Vec3::from_array(k))
     }
+
+    /// The diffuse part that the albedos `rho_d` show under `env`: the order-2 irradiance
+    /// / pi of `env` (which carries more than 99% of a Lambertian surface's irradiance),
+    /// scaled to a mean of 1, with the albedos carrying the scale. `None` where `env` has
+    /// no positive mean in some channel.
+    pub fn of_lighting(rho_d: &[Vec3], env: &CubeMap) -> Option<DiffuseFit> {
+        let proj = sh_projection(env);
+        let y00 = sh9(Vec3::Z)[0] as f64;
+        let mut coeffs = [[0.0f32; SH_COUNT]; 3];
+        let mut scale = [0.0f64; 3];
+        for c in 0..3 {
+            scale[c] = proj[c][0] * y00;
+            if !(scale[c].is_finite() && scale[c] > 0.0) {
+                return None;
+            }
+            for j in 0..SH_COUNT {
+                coeffs[c][j] = (SH_IRRADIANCE_OVER_PI[j] as f64 * proj[c][j] / scale[c]) as f32;
+            }
+        }
+        let rho_d = rho_d
+            .iter()
+            .map(|r| Vec3::from_array(std::array::from_fn(|c| (r[c] as f64 * scale[c]) as f32)))
+            .collect();
+        Some(DiffuseFit { rho_d, coeffs })
+    }
+}
+
+/// The order-2 spherical-harmonic coefficients of `env`, per channel.
+fn sh_projection(env: &CubeMap) -> [[f64; SH_COUNT]; 3] {
+    let geo = CubeGeometry::new(env.n);
+    let mut proj = [[0.0f64; SH_COUNT]; 3];
+    for (k, d) in geo.direction.iter().enumerate() {
+        let y = sh9(*d);
+        let v = env.data[k] * geo.solid_angle_sr[k];
+        for c in 0..3 {
+            for j in 0..SH_COUNT {
+                proj[c][j] += (v[c] * y[j]) as f64;
+            }
+        }
+    }
+    proj
 }
 
 /// A Lambertian fit to every seen point's observations, before anything else is known
@@ -687,6 +718,47 @@ mod tests {
             .sum::<f32>()
             / 60.0;
         assert!(plain > 1.1 * mean_diffuse);
+    }
+
+    #[test]
+    fn diffuse_part_of_a_lighting_predicts_the_lambertian_radiance() {
+        // A lighting of orders 0-2 has an irradiance of orders 0-2, which the prediction
+        // must give exactly (up to the cube map's quadrature); under the procedural
+        // studio's sharp lights the orders above 2 that it drops carry a few percent
+        // (Ramamoorthi and Hanrahan 2001: over 99% of the energy is in orders 0-2).
+        let smooth = CubeMap::from_fn(32, |w| {
+            Vec3::new(1.0, 0.7, 0.4)
+                + Vec3::new(0.5, -0.2, 0.1) * w.z
+                + Vec3::splat(0.3) * w.x * w.y
+        });
+        assert!(relative_rms(&smooth) < 0.01, "{}", relative_rms(&smooth));
+        let studio = crate::envmap::Procedural::Studio.to_cubemap(32);
+        assert!(relative_rms(&studio) < 0.08, "{}", relative_rms(&studio));
+        // A black lighting has no diffuse part to scale.
+        assert!(DiffuseFit::of_lighting(&[Vec3::ONE], &CubeMap::new(8)).is_none());
+    }
+
+    /// The relative RMS difference of [`DiffuseFit::of_lighting`]'s prediction from the
+    /// brute-force Lambertian radiance under `env`, over normals spread over the sphere.
+    fn relative_rms(env: &CubeMap) -> f32 {
+        let lighting = crate::integral::Lighting::new(env.clone());
+        let rho = [Vec3::new(0.5, 0.3, 0.1), Vec3::new(0.05, 0.2, 0.9)];
+        let fit = DiffuseFit::of_lighting(&rho, env).unwrap();
+        let (mut num, mut den) = (Vec3::ZERO, Vec3::ZERO);
+        for (p, r) in rho.iter().enumerate() {
+            for k in 0..200 {
+                // A spiral over the whole sphere.
+                let z = 1.0 - 2.0 * (k as f32 + 0.5) / 200.0;
+                let a = k as f32 * 2.399_963;
+                let s = (1.0 - z * z).sqrt();
+                let n = Vec3::new(s * a.cos(), s * a.sin(), z);
+                let want = *r * lighting.irradiance(n) / PI;
+                let got = fit.predict(p, n);
+                num += (got - want) * (got - want);
+                den += want * want;
+            }
+        }
+        (num / den).max_element().sqrt()
     }
 
     /// Point `p`'s mirror path: a great circle (its own axis) sampled at 720 directions,

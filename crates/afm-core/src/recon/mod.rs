@@ -577,13 +577,24 @@ impl<'a> Solver<'a> {
 
     /// Runs the initialisation (§4.4) and the first lighting solve.
     pub fn initialise(&self) -> crate::Result<Checkpoint> {
+        self.initialise_with(None)
+    }
+
+    /// [`Solver::initialise`] with the Lambertian start's diffuse part given (`Some`: the
+    /// oracle's experiment with the truth's) instead of fitted.
+    pub fn initialise_with(
+        &self,
+        given_diffuse: Option<init::DiffuseFit>,
+    ) -> crate::Result<Checkpoint> {
         check_solvable(self.traces, &self.params)?;
         let t0 = Instant::now();
         let tr = self.traces;
         let nf = tr.n_frames();
         let np = tr.n_points();
         // The Lambertian start (off: the paper's rho_d = 0).
-        let diffuse = if self.params.diffuse_init {
+        let diffuse = if given_diffuse.is_some() {
+            given_diffuse
+        } else if self.params.diffuse_init {
             self.progress.stage("initialisation: diffuse fit", 1);
             let per_point: Vec<Vec<(Vec3, Vec3)>> = (0..np)
                 .into_par_iter()

@@ -389,7 +389,15 @@ pub fn residual_breakdown(
 }
 
 /// The experiments [`run`] knows, in the order it runs them.
-pub const EXPERIMENTS: [&str; 6] = ["albedo", "ndf", "refine", "lighting", "alternate", "init"];
+pub const EXPERIMENTS: [&str; 7] = [
+    "albedo",
+    "ndf",
+    "refine",
+    "lighting",
+    "alternate",
+    "init",
+    "init-true-diffuse",
+];
 
 /// Runs the oracle experiments and returns the table.
 pub fn run(
@@ -516,18 +524,7 @@ pub fn run(
         for it in 1..=solver.params.iterations.max(1) {
             solver.iterate(&mut ck)?;
             let e = format!("alternation from truth, iteration {it}");
-            push_material_errors(&mut rows, &e, truth, &solver.maps_of(&ck));
-            let env = Solver::lighting_map(&ck);
-            row(
-                &mut rows,
-                &e,
-                "lighting error",
-                lighting_error(truth_lighting, &env).unwrap_or(f64::NAN),
-            );
-            for (metric, v) in lighting_error_parts(truth_lighting, &env) {
-                row(&mut rows, &e, &metric, v);
-            }
-            row(&mut rows, &e, "objective", solver.objective(&ck));
+            push_state_rows(&mut rows, &e, solver, &ck, truth, truth_lighting);
         }
     }
     if on("init") {
@@ -545,7 +542,62 @@ pub fn run(
         );
         row(&mut rows, e, "objective", solver.objective(&ck));
     }
+    if on("init-true-diffuse") {
+        // 7. The initialisation with the truth's diffuse part as its Lambertian start, then
+        // the alternation: whether the start's diffuse/specular split is what fails.
+        progress.message("oracle: initialisation from the true diffuse part");
+        let rho_d: Vec<glam::Vec3> = truth_ck
+            .points
+            .iter()
+            .map(|p| glam::Vec3::from_array(p.rho_d))
+            .collect();
+        let diffuse =
+            super::init::DiffuseFit::of_lighting(&rho_d, truth_lighting).ok_or_else(|| {
+                crate::Error::Invalid(
+                    "init-true-diffuse: the true lighting has no diffuse part (a channel's \
+                     mean is not positive)"
+                        .into(),
+                )
+            })?;
+        let mut ck = solver.initialise_with(Some(diffuse))?;
+        for it in 0..=solver.params.iterations {
+            if it > 0 {
+                solver.iterate(&mut ck)?;
+            }
+            let e = format!("true-diffuse start, iteration {it}");
+            push_state_rows(&mut rows, &e, solver, &ck, truth, truth_lighting);
+        }
+    }
     Ok((rows, given_lighting))
+}
+
+/// The rows that score a whole state: its materials, its lighting (and the lighting's
+/// parts) and its objective.
+fn push_state_rows(
+    rows: &mut Vec<OracleRow>,
+    experiment: &str,
+    solver: &Solver,
+    ck: &Checkpoint,
+    truth: &MaterialMaps,
+    truth_lighting: &CubeMap,
+) {
+    push_material_errors(rows, experiment, truth, &solver.maps_of(ck));
+    let mut row = |metric: &str, value: f64| {
+        rows.push(OracleRow {
+            experiment: experiment.into(),
+            metric: metric.into(),
+            value,
+        })
+    };
+    let env = Solver::lighting_map(ck);
+    row(
+        "lighting error",
+        lighting_error(truth_lighting, &env).unwrap_or(f64::NAN),
+    );
+    for (metric, v) in lighting_error_parts(truth_lighting, &env) {
+        row(&metric, v);
+    }
+    row("objective", solver.objective(ck));
 }
 
 #[cfg(test)]
