@@ -531,16 +531,14 @@ pub fn run(
         // 6. The initialisation alone.
         progress.message("oracle: initialisation");
         let ck = solver.initialise()?;
-        let e = "initialisation";
-        push_material_errors(&mut rows, e, truth, &solver.maps_of(&ck));
-        let env = Solver::lighting_map(&ck);
-        row(
+        push_state_rows(
             &mut rows,
-            e,
-            "lighting error",
-            lighting_error(truth_lighting, &env).unwrap_or(f64::NAN),
+            "initialisation",
+            solver,
+            &ck,
+            truth,
+            truth_lighting,
         );
-        row(&mut rows, e, "objective", solver.objective(&ck));
     }
     if on("init-true-diffuse") {
         // 7. The initialisation with the truth's diffuse part as its Lambertian start, then
