@@ -466,7 +466,7 @@ fn an_initialisation_given_the_true_diffuse_part_keeps_its_albedos_up_to_one_sca
         .iter()
         .map(|p| Vec3::from_array(p.rho_d))
         .collect();
-    let given = afm_core::recon::init::DiffuseFit::of_lighting(&rho, &env).unwrap();
+    let given = afm_core::recon::init::DiffuseFit::of_lighting(&rho, &env, 2).unwrap();
     let ck = solver.initialise_with(Some(given)).unwrap();
     let mut checked = 0;
     for c in 0..3 {
@@ -508,5 +508,59 @@ fn an_initialisation_given_the_true_diffuse_part_keeps_its_albedos_up_to_one_sca
         spread(&fitted) > 100.0 * spread(&ck).max(1e-7),
         "{}",
         spread(&fitted)
+    );
+}
+
+#[test]
+fn the_object_wide_model_selection_drops_the_lobes_of_a_diffuse_sphere_only() {
+    // A Lambertian sphere: the albedo fit finds spurious broad lobes that take part of the
+    // diffuse shading; with the object-wide selection (`specular_min_gain_global`) the
+    // specular term must go at every point. On the patchwork, whose metal's highlights
+    // the specular term explains, it must stay.
+    let solve = |capture: &Capture, gain: f32| -> Vec<[f32; 3]> {
+        let p = Params {
+            specular_min_gain_global: gain,
+            ..params()
+        };
+        let solver = Solver::new(&capture.2, p, &NoProgress);
+        let mut ck = solver.initialise().unwrap();
+        solver.iterate(&mut ck).unwrap();
+        ck.points
+            .iter()
+            .filter(|p| p.seen)
+            .map(|p| p.rho_s)
+            .collect()
+    };
+    let lobed = |rho_s: &[[f32; 3]]| rho_s.iter().filter(|s| s.iter().sum::<f32>() > 0.0).count();
+    let diffuse = capture(
+        MaterialLayout::Homogeneous(MaterialParams {
+            rho_d: Vec3::new(0.6, 0.4, 0.3),
+            rho_s: Vec3::ZERO,
+            family: afm_core::synth::NdfFamily::Ggx,
+            roughness: 0.3,
+        }),
+        64,
+        60,
+    );
+    let per_point = solve(&diffuse, 0.0);
+    assert!(
+        lobed(&per_point) > per_point.len() / 2,
+        "without the selection {} of {} points have a lobe",
+        lobed(&per_point),
+        per_point.len()
+    );
+    let selected = solve(&diffuse, 0.5);
+    assert_eq!(
+        lobed(&selected),
+        0,
+        "{} points kept a lobe",
+        lobed(&selected)
+    );
+    let patchwork = solve(&small_capture(), 0.5);
+    assert!(
+        lobed(&patchwork) > patchwork.len() / 2,
+        "{} of {} patchwork points kept a lobe",
+        lobed(&patchwork),
+        patchwork.len()
     );
 }

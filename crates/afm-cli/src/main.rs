@@ -173,7 +173,22 @@ fn dispatch(c: Command) -> anyhow::Result<()> {
     }
 }
 
+/// Restores the default action of `SIGPIPE` (terminate quietly), which the Rust runtime
+/// sets to ignore: `afm validate ... | head` would otherwise panic in `println!` once
+/// `head` closes the pipe. Every Unix tool behaves this way.
+#[cfg(unix)]
+#[allow(unsafe_code)]
+fn default_sigpipe() {
+    // SAFETY: called once at the start of `main`, before any other thread exists;
+    // `signal` with `SIG_DFL` installs no handler code of ours.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn main() -> ExitCode {
+    #[cfg(unix)]
+    default_sigpipe();
     let cli = Cli::parse();
     let outcome = dispatch(cli.command);
     match outcome {

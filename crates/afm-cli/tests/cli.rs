@@ -1151,3 +1151,27 @@ fn reconstruct_densifies_a_subset_and_resumes_to_the_same_maps() {
     let report = read_json(&dir.join("report.json"));
     assert!(report["relight_mean"].as_f64().unwrap().is_finite());
 }
+
+#[cfg(unix)]
+#[test]
+fn a_closed_stdout_ends_the_command_quietly_not_in_a_panic() {
+    // `afm info CAPTURE | head`: the reader is gone before afm writes. The report goes to a
+    // pipe whose read end is already closed; afm must stop as any Unix tool does (killed
+    // by SIGPIPE, nothing on stderr), not panic in `println!`.
+    let dir = tempfile::tempdir().unwrap();
+    let cap = dir.path().join("cap");
+    let mut args = vec!["synth", "--out", s(&cap), "--material", "homogeneous"];
+    args.extend_from_slice(TINY);
+    ok(&args);
+    let (reader, writer) = std::io::pipe().expect("pipe");
+    drop(reader);
+    let out = Command::new(env!("CARGO_BIN_EXE_afm"))
+        .args(["info", s(&cap)])
+        .stdout(writer)
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .expect("cannot start the afm binary");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(!out.status.success(), "{:?}", out.status);
+}

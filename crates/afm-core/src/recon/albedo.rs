@@ -73,20 +73,38 @@ pub fn fit_albedo_prior(
     (rho_d, rho_s, rms)
 }
 
-/// [`fit_albedo`] with model selection (not in the paper): the specular term is kept only
-/// where it lowers the RMS residual (luminance-weighted) of the diffuse-only fit by at least
-/// `min_gain` (a fraction). A broad lobe can otherwise absorb the shading of a diffuse
-/// point, and its albedo spreads. Returns `(rho_d, rho_s, rms, specular_kept)`.
-pub fn fit_albedo_selected(
+/// Both models of a point's trace for model selection (not in the paper): the fit with the
+/// specular term ([`fit_albedo_prior`]) and the diffuse-only fit, each with its plain
+/// (unweighted) sum of squared luminance residuals.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AlbedoCandidates {
+    pub rho_d: Vec3,
+    pub rho_s: Vec3,
+    pub rms: Vec3,
+    pub squared_residual: f64,
+    pub diffuse_only_rho_d: Vec3,
+    pub diffuse_only_rms: Vec3,
+    pub diffuse_only_squared_residual: f64,
+}
+
+impl AlbedoCandidates {
+    /// `(rho_d, rho_s, rms)` of the model chosen: with the specular term or without.
+    pub fn choose(&self, specular: bool) -> (Vec3, Vec3, Vec3) {
+        if specular {
+            (self.rho_d, self.rho_s, self.rms)
+        } else {
+            (self.diffuse_only_rho_d, Vec3::ZERO, self.diffuse_only_rms)
+        }
+    }
+}
+
+/// Fits both models of [`AlbedoCandidates`].
+pub fn fit_albedo_candidates(
     obs: &[AlbedoObservation],
     irls_iterations: usize,
-    min_gain: f32,
     prior: Option<SplitPrior>,
-) -> (Vec3, Vec3, Vec3, bool) {
+) -> AlbedoCandidates {
     let (d, s, rms) = fit_albedo_prior(obs, irls_iterations, prior);
-    if min_gain <= 0.0 || s == Vec3::ZERO {
-        return (d, s, rms, s != Vec3::ZERO);
-    }
     let diffuse_only: Vec<AlbedoObservation> = obs
         .iter()
         .map(|o| AlbedoObservation {
@@ -105,12 +123,49 @@ pub fn fit_albedo_selected(
             })
             .sum::<f64>()
     };
-    let (e1, e0) = (plain(d, s).sqrt(), plain(d0, Vec3::ZERO).sqrt());
-    if e1 > (1.0 - min_gain as f64) * e0 {
-        (d0, Vec3::ZERO, rms0, false)
-    } else {
-        (d, s, rms, true)
+    AlbedoCandidates {
+        rho_d: d,
+        rho_s: s,
+        rms,
+        squared_residual: plain(d, s),
+        diffuse_only_rho_d: d0,
+        diffuse_only_rms: rms0,
+        diffuse_only_squared_residual: plain(d0, Vec3::ZERO),
     }
+}
+
+/// Whether a specular term earns its place: it lowers the RMS residual of the
+/// diffuse-only model (`squared_without`, a sum of squares) by at least `min_gain` (a
+/// fraction). Always where `min_gain <= 0`.
+pub fn specular_earns_its_place(squared_with: f64, squared_without: f64, min_gain: f32) -> bool {
+    min_gain <= 0.0 || squared_with.sqrt() <= (1.0 - min_gain as f64) * squared_without.sqrt()
+}
+
+/// [`fit_albedo`] with model selection (not in the paper): the specular term is kept only
+/// where it lowers the RMS residual (luminance-weighted) of the diffuse-only fit by at least
+/// `min_gain` (a fraction). A broad lobe can otherwise absorb the shading of a diffuse
+/// point, and its albedo spreads. Returns `(rho_d, rho_s, rms, specular_kept)`.
+pub fn fit_albedo_selected(
+    obs: &[AlbedoObservation],
+    irls_iterations: usize,
+    min_gain: f32,
+    prior: Option<SplitPrior>,
+) -> (Vec3, Vec3, Vec3, bool) {
+    if min_gain <= 0.0 {
+        let (d, s, rms) = fit_albedo_prior(obs, irls_iterations, prior);
+        return (d, s, rms, s != Vec3::ZERO);
+    }
+    let c = fit_albedo_candidates(obs, irls_iterations, prior);
+    if c.rho_s == Vec3::ZERO {
+        return (c.rho_d, c.rho_s, c.rms, false);
+    }
+    let keep = specular_earns_its_place(
+        c.squared_residual,
+        c.diffuse_only_squared_residual,
+        min_gain,
+    );
+    let (d, s, rms) = c.choose(keep);
+    (d, s, rms, keep)
 }
 
 fn fit_channel(

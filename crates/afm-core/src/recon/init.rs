@@ -197,19 +197,53 @@ pub fn initial_ndf(runs: &TraceRuns, shock_tol: f32, edge_fraction: f32) -> Opti
     Some(ndf)
 }
 
+/// Spherical harmonics of the diffuse shading: orders 0, 1, 2 and 4 (a Lambertian
+/// surface's irradiance has no order 3, and none of any odd order above 1).
+pub const DIFFUSE_SH: usize = 18;
+
+/// The real spherical harmonics of orders 0-2 ([`sh9`]) followed by the nine of order 4
+/// (`Y_4-4 .. Y_44`), orthonormal on the sphere, at the unit direction `d`.
+pub fn sh_diffuse(d: Vec3) -> [f32; DIFFUSE_SH] {
+    let low = sh9(d);
+    let (x, y, z) = (d.x, d.y, d.z);
+    let (x2, y2, z2) = (x * x, y * y, z * z);
+    let mut out = [0.0f32; DIFFUSE_SH];
+    out[..SH_COUNT].copy_from_slice(&low);
+    out[9] = 2.503_343 * x * y * (x2 - y2);
+    out[10] = 1.770_130_8 * y * z * (3.0 * x2 - y2);
+    out[11] = 0.946_174_7 * x * y * (7.0 * z2 - 1.0);
+    out[12] = 0.669_046_5 * y * z * (7.0 * z2 - 3.0);
+    out[13] = 0.105_785_55 * (35.0 * z2 * z2 - 30.0 * z2 + 3.0);
+    out[14] = 0.669_046_5 * x * z * (7.0 * z2 - 3.0);
+    out[15] = 0.473_087_35 * (x2 - y2) * (7.0 * z2 - 1.0);
+    out[16] = 1.770_130_8 * x * z * (x2 - 3.0 * y2);
+    out[17] = 0.625_835_7 * (x2 * x2 - 6.0 * x2 * y2 + y2 * y2);
+    out
+}
+
+/// How many of [`sh_diffuse`]'s functions a diffuse shading of `order` (2 or 4) uses.
+pub fn diffuse_sh_count(order: usize) -> usize {
+    if order >= 4 {
+        DIFFUSE_SH
+    } else {
+        SH_COUNT
+    }
+}
+
 /// What [`fit_diffuse`] found: per point a diffuse albedo, and the diffuse shading
-/// `S_c(n) = sum_k coeffs[c][k] Y_k(n)` (order-2 spherical harmonics of the world normal)
-/// they multiply. The pair is known up to one scale per channel: `S` has mean 1 over
-/// the sphere.
+/// `S_c(n) = sum_k coeffs[c][k] Y_k(n)` (spherical harmonics of the world normal, orders
+/// 0-2 or 0-4 as fitted, [`sh_diffuse`]) they multiply. The pair is known up to one scale
+/// per channel: `S` has mean 1 over the sphere.
 #[derive(Clone, Debug, PartialEq)]
 pub struct DiffuseFit {
     pub rho_d: Vec<Vec3>,
-    pub coeffs: [[f32; SH_COUNT]; 3],
+    pub coeffs: [[f32; DIFFUSE_SH]; 3],
 }
 
 /// Irradiance / pi of a lighting with SH coefficients `L` is `(A_l / pi) L_lm`, with
-/// `A_0 / pi = 1`, `A_1 / pi = 2 / 3`, `A_2 / pi = 1 / 4` (Ramamoorthi and Hanrahan 2001).
-const SH_IRRADIANCE_OVER_PI: [f32; SH_COUNT] = [
+/// `A_0 / pi = 1`, `A_1 / pi = 2 / 3`, `A_2 / pi = 1 / 4`, `A_4 / pi = -1 / 24`
+/// (Ramamoorthi and Hanrahan 2001).
+const SH_IRRADIANCE_OVER_PI: [f32; DIFFUSE_SH] = [
     1.0,
     2.0 / 3.0,
     2.0 / 3.0,
@@ -219,16 +253,25 @@ const SH_IRRADIANCE_OVER_PI: [f32; SH_COUNT] = [
     0.25,
     0.25,
     0.25,
+    -1.0 / 24.0,
+    -1.0 / 24.0,
+    -1.0 / 24.0,
+    -1.0 / 24.0,
+    -1.0 / 24.0,
+    -1.0 / 24.0,
+    -1.0 / 24.0,
+    -1.0 / 24.0,
+    -1.0 / 24.0,
 ];
 
 impl DiffuseFit {
-    /// The order-2 lighting whose irradiance / pi is the shading (clamped at zero), at
-    /// `n` texels per cube edge.
+    /// The lighting (of the shading's orders) whose irradiance / pi is the shading
+    /// (clamped at zero), at `n` texels per cube edge.
     pub fn lighting(&self, n: usize) -> CubeMap {
         CubeMap::from_fn(n, |w| {
-            let y = sh9(w);
+            let y = sh_diffuse(w);
             Vec3::from_array(std::array::from_fn(|c| {
-                (0..SH_COUNT)
+                (0..DIFFUSE_SH)
                     .map(|k| self.coeffs[c][k] / SH_IRRADIANCE_OVER_PI[k] * y[k])
                     .sum::<f32>()
                     .max(0.0)
@@ -238,7 +281,7 @@ impl DiffuseFit {
 
     /// The shading at world normal `n` (clamped at zero).
     pub fn shading(&self, n: Vec3) -> Vec3 {
-        let y = sh9(n);
+        let y = sh_diffuse(n);
         Vec3::from_array(std::array::from_fn(|c| {
             self.coeffs[c]
                 .iter()
@@ -256,14 +299,14 @@ impl DiffuseFit {
 
     /// The scale per channel that carries the shading onto the irradiance of `env`
     /// (`rho_d = rho_fit / k` then reflects `rho_d Irr(env) / pi` ~ the fitted diffuse): the
-    /// least-squares match of `S` to the order-2 projection of `Irr(env) / pi`. `None`
-    /// where `env` has no such component.
+    /// least-squares match of `S` to the projection of `Irr(env) / pi` on the shading's
+    /// harmonics. `None` where `env` has no such component.
     pub fn scale_to(&self, env: &CubeMap) -> Option<Vec3> {
         let proj = sh_projection(env);
         let mut k = [0.0f32; 3];
         for c in 0..3 {
             let (mut num, mut den) = (0.0f64, 0.0f64);
-            for j in 0..SH_COUNT {
+            for j in 0..DIFFUSE_SH {
                 let b = self.coeffs[c][j] as f64;
                 num += b * SH_IRRADIANCE_OVER_PI[j] as f64 * proj[c][j];
                 den += b * b;
@@ -276,21 +319,22 @@ impl DiffuseFit {
         Some(Vec3::from_array(k))
     }
 
-    /// The diffuse part that the albedos `rho_d` show under `env`: the order-2 irradiance
-    /// / pi of `env` (which carries more than 99% of a Lambertian surface's irradiance),
-    /// scaled to a mean of 1, with the albedos carrying the scale. `None` where `env` has
-    /// no positive mean in some channel.
-    pub fn of_lighting(rho_d: &[Vec3], env: &CubeMap) -> Option<DiffuseFit> {
+    /// The diffuse part that the albedos `rho_d` show under `env`: the irradiance / pi of
+    /// `env` up to `order` (2 or 4; orders 0-2 carry more than 99% of a Lambertian
+    /// surface's irradiance under smooth lighting, less under small bright lights), scaled
+    /// to a mean of 1, with the albedos carrying the scale. `None` where `env` has no
+    /// positive mean in some channel.
+    pub fn of_lighting(rho_d: &[Vec3], env: &CubeMap, order: usize) -> Option<DiffuseFit> {
         let proj = sh_projection(env);
         let y00 = sh9(Vec3::Z)[0] as f64;
-        let mut coeffs = [[0.0f32; SH_COUNT]; 3];
+        let mut coeffs = [[0.0f32; DIFFUSE_SH]; 3];
         let mut scale = [0.0f64; 3];
         for c in 0..3 {
             scale[c] = proj[c][0] * y00;
             if !(scale[c].is_finite() && scale[c] > 0.0) {
                 return None;
             }
-            for j in 0..SH_COUNT {
+            for j in 0..diffuse_sh_count(order) {
                 coeffs[c][j] = (SH_IRRADIANCE_OVER_PI[j] as f64 * proj[c][j] / scale[c]) as f32;
             }
         }
@@ -302,15 +346,15 @@ impl DiffuseFit {
     }
 }
 
-/// The order-2 spherical-harmonic coefficients of `env`, per channel.
-fn sh_projection(env: &CubeMap) -> [[f64; SH_COUNT]; 3] {
+/// The coefficients of `env` on [`sh_diffuse`]'s harmonics, per channel.
+fn sh_projection(env: &CubeMap) -> [[f64; DIFFUSE_SH]; 3] {
     let geo = CubeGeometry::new(env.n);
-    let mut proj = [[0.0f64; SH_COUNT]; 3];
+    let mut proj = [[0.0f64; DIFFUSE_SH]; 3];
     for (k, d) in geo.direction.iter().enumerate() {
-        let y = sh9(*d);
+        let y = sh_diffuse(*d);
         let v = env.data[k] * geo.solid_angle_sr[k];
         for c in 0..3 {
-            for j in 0..SH_COUNT {
+            for j in 0..DIFFUSE_SH {
                 proj[c][j] += (v[c] * y[j]) as f64;
             }
         }
@@ -326,21 +370,26 @@ fn sh_projection(env: &CubeMap) -> [[f64; SH_COUNT]; 3] {
 /// it full weight: the fit follows each trace's lower envelope. `points[p]` holds the
 /// point's `(world normal, radiance)` pairs (empty for points not seen). Each channel is
 /// fitted on its own. `None` if no point has observations.
-pub fn fit_diffuse(points: &[Vec<(Vec3, Vec3)>], rounds: usize) -> Option<DiffuseFit> {
+pub fn fit_diffuse(
+    points: &[Vec<(Vec3, Vec3)>],
+    rounds: usize,
+    order: usize,
+) -> Option<DiffuseFit> {
+    let m = diffuse_sh_count(order);
     let total: usize = points.iter().map(Vec::len).sum();
     if total == 0 {
         return None;
     }
-    let ys: Vec<Vec<[f32; SH_COUNT]>> = points
+    let ys: Vec<Vec<[f32; DIFFUSE_SH]>> = points
         .iter()
-        .map(|obs| obs.iter().map(|(n, _)| sh9(*n)).collect())
+        .map(|obs| obs.iter().map(|(n, _)| sh_diffuse(*n)).collect())
         .collect();
     let mut rho = vec![Vec3::ZERO; points.len()];
-    let mut coeffs = [[0.0f32; SH_COUNT]; 3];
+    let mut coeffs = [[0.0f32; DIFFUSE_SH]; 3];
     let y00 = sh9(Vec3::Z)[0];
     for c in 0..3 {
         // Start: constant shading, each point at its trace's 30% quantile.
-        let mut b = [0.0f64; SH_COUNT];
+        let mut b = [0.0f64; DIFFUSE_SH];
         b[0] = 1.0 / y00 as f64;
         let mut r: Vec<f64> = points
             .iter()
@@ -353,7 +402,7 @@ pub fn fit_diffuse(points: &[Vec<(Vec3, Vec3)>], rounds: usize) -> Option<Diffus
                 *v.select_nth_unstable_by(k, f32::total_cmp).1 as f64
             })
             .collect();
-        let shade = |b: &[f64; SH_COUNT], y: &[f32; SH_COUNT]| -> f64 {
+        let shade = |b: &[f64; DIFFUSE_SH], y: &[f32; DIFFUSE_SH]| -> f64 {
             b.iter()
                 .zip(y)
                 .map(|(a, v)| a * *v as f64)
@@ -379,26 +428,26 @@ pub fn fit_diffuse(points: &[Vec<(Vec3, Vec3)>], rounds: usize) -> Option<Diffus
                 }
             };
             // The shading given the albedos.
-            let mut ata = vec![0.0f64; SH_COUNT * SH_COUNT];
-            let mut atb = vec![0.0f64; SH_COUNT];
+            let mut ata = vec![0.0f64; m * m];
+            let mut atb = vec![0.0f64; m];
             for (p, obs) in points.iter().enumerate() {
                 for (o, y) in obs.iter().zip(&ys[p]) {
                     let i = o.1[c] as f64;
                     let w = weight(i - r[p] * shade(&b, y));
-                    for j in 0..SH_COUNT {
+                    for j in 0..m {
                         let aj = r[p] * y[j] as f64;
                         atb[j] += w * aj * i;
-                        for k in 0..SH_COUNT {
-                            ata[j * SH_COUNT + k] += w * aj * r[p] * y[k] as f64;
+                        for k in 0..m {
+                            ata[j * m + k] += w * aj * r[p] * y[k] as f64;
                         }
                     }
                 }
             }
-            let tr: f64 = (0..SH_COUNT).map(|j| ata[j * SH_COUNT + j]).sum::<f64>();
-            for j in 0..SH_COUNT {
-                ata[j * SH_COUNT + j] += 1e-9 * tr.max(1e-30);
+            let tr: f64 = (0..m).map(|j| ata[j * m + j]).sum::<f64>();
+            for j in 0..m {
+                ata[j * m + j] += 1e-9 * tr.max(1e-30);
             }
-            let Some(x) = super::low_frequency::solve_spd(&ata, &atb, SH_COUNT) else {
+            let Some(x) = super::low_frequency::solve_spd(&ata, &atb, m) else {
                 break;
             };
             if x[0].is_nan() || x[0] <= 0.0 {
@@ -406,7 +455,7 @@ pub fn fit_diffuse(points: &[Vec<(Vec3, Vec3)>], rounds: usize) -> Option<Diffus
             }
             // Mean shading 1 over the sphere; the albedos carry the scale.
             let s = x[0] * y00 as f64;
-            for j in 0..SH_COUNT {
+            for j in 0..m {
                 b[j] = x[j] / s;
             }
             for v in &mut r {
@@ -428,7 +477,7 @@ pub fn fit_diffuse(points: &[Vec<(Vec3, Vec3)>], rounds: usize) -> Option<Diffus
         for (p, v) in r.iter().enumerate() {
             rho[p][c] = *v as f32;
         }
-        for j in 0..SH_COUNT {
+        for j in 0..DIFFUSE_SH {
             coeffs[c][j] = b[j] as f32;
         }
     }
@@ -674,7 +723,7 @@ mod tests {
                     .collect()
             })
             .collect();
-        let fit = fit_diffuse(&points, 8).unwrap();
+        let fit = fit_diffuse(&points, 8, 2).unwrap();
         let k = fit.scale_to(&env).unwrap();
         let mut worst = 0.0f32;
         for (p, r) in rho.iter().enumerate() {
@@ -721,6 +770,62 @@ mod tests {
     }
 
     #[test]
+    fn the_diffuse_harmonics_are_orthonormal() {
+        // Integrated over a fine cube map, Y_j Y_k must give the identity.
+        let geo = CubeGeometry::new(64);
+        let mut gram = [[0.0f64; DIFFUSE_SH]; DIFFUSE_SH];
+        for (d, w) in geo.direction.iter().zip(&geo.solid_angle_sr) {
+            let y = sh_diffuse(*d);
+            for j in 0..DIFFUSE_SH {
+                for k in 0..DIFFUSE_SH {
+                    gram[j][k] += (y[j] * y[k] * w) as f64;
+                }
+            }
+        }
+        for (j, row) in gram.iter().enumerate() {
+            for (k, g) in row.iter().enumerate() {
+                let want = if j == k { 1.0 } else { 0.0 };
+                assert!((g - want).abs() < 2e-3, "<Y_{j}, Y_{k}> = {g}");
+            }
+        }
+    }
+
+    #[test]
+    fn an_order_four_start_fits_the_albedos_under_sharp_lights() {
+        // Lambertian points under the procedural studio (brute-force irradiance): the
+        // order-4 shading's albedos are closer to the truth, up to one scale, than
+        // order 2's.
+        let env = crate::envmap::Procedural::Studio.to_cubemap(32);
+        let lighting = crate::integral::Lighting::new(env.clone());
+        let mut rng = crate::synth::Rng::new(11);
+        let rho: Vec<f32> = (0..30).map(|_| 0.1 + 0.8 * rng.uniform()).collect();
+        let points: Vec<Vec<(Vec3, Vec3)>> = rho
+            .iter()
+            .map(|r| {
+                (0..80)
+                    .map(|_| {
+                        let n = Vec3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
+                        (n, *r * lighting.irradiance(n) / PI)
+                    })
+                    .collect()
+            })
+            .collect();
+        let spread = |order: usize| -> f32 {
+            let fit = fit_diffuse(&points, 8, order).unwrap();
+            let ratio: Vec<f32> = fit.rho_d.iter().zip(&rho).map(|(g, r)| g.x / r).collect();
+            let mean = ratio.iter().sum::<f32>() / ratio.len() as f32;
+            (ratio.iter().map(|q| (q / mean - 1.0).powi(2)).sum::<f32>() / ratio.len() as f32)
+                .sqrt()
+        };
+        let (two, four) = (spread(2), spread(4));
+        eprintln!("albedo spread under the studio: order 2 {two:.4}, order 4 {four:.4}");
+        assert!(
+            four < 0.5 * two && four < 0.01,
+            "order 4 {four}, order 2 {two}"
+        );
+    }
+
+    #[test]
     fn diffuse_part_of_a_lighting_predicts_the_lambertian_radiance() {
         // A lighting of orders 0-2 has an irradiance of orders 0-2, which the prediction
         // must give exactly (up to the cube map's quadrature); under the procedural
@@ -731,19 +836,33 @@ mod tests {
                 + Vec3::new(0.5, -0.2, 0.1) * w.z
                 + Vec3::splat(0.3) * w.x * w.y
         });
-        assert!(relative_rms(&smooth) < 0.01, "{}", relative_rms(&smooth));
+        assert!(
+            relative_rms(&smooth, 2) < 0.01,
+            "{}",
+            relative_rms(&smooth, 2)
+        );
+        assert!(
+            relative_rms(&smooth, 4) < 0.01,
+            "{}",
+            relative_rms(&smooth, 4)
+        );
         let studio = crate::envmap::Procedural::Studio.to_cubemap(32);
-        assert!(relative_rms(&studio) < 0.08, "{}", relative_rms(&studio));
+        let (two, four) = (relative_rms(&studio, 2), relative_rms(&studio, 4));
+        eprintln!("prediction under the studio: order 2 {two:.4}, order 4 {four:.4}");
+        assert!(two < 0.08, "{two}");
+        // Order 4 holds most of what order 2 drops (the Lambertian kernel's order-4 term is
+        // A_4 / A_0 = -1/24; orders 6 and up are below 1/64).
+        assert!(four < 0.5 * two, "order 4 {four}, order 2 {two}");
         // A black lighting has no diffuse part to scale.
-        assert!(DiffuseFit::of_lighting(&[Vec3::ONE], &CubeMap::new(8)).is_none());
+        assert!(DiffuseFit::of_lighting(&[Vec3::ONE], &CubeMap::new(8), 2).is_none());
     }
 
     /// The relative RMS difference of [`DiffuseFit::of_lighting`]'s prediction from the
     /// brute-force Lambertian radiance under `env`, over normals spread over the sphere.
-    fn relative_rms(env: &CubeMap) -> f32 {
+    fn relative_rms(env: &CubeMap, order: usize) -> f32 {
         let lighting = crate::integral::Lighting::new(env.clone());
         let rho = [Vec3::new(0.5, 0.3, 0.1), Vec3::new(0.05, 0.2, 0.9)];
-        let fit = DiffuseFit::of_lighting(&rho, env).unwrap();
+        let fit = DiffuseFit::of_lighting(&rho, env, order).unwrap();
         let (mut num, mut den) = (Vec3::ZERO, Vec3::ZERO);
         for (p, r) in rho.iter().enumerate() {
             for k in 0..200 {

@@ -202,6 +202,15 @@ pub struct Params {
     pub diffuse_init: bool,
     /// Alternations of that fit.
     pub diffuse_init_rounds: usize,
+    /// Order of the Lambertian start's shading ([`init::fit_diffuse`]): 2 (nine
+    /// harmonics), or 4 (orders 0-2 and 4, eighteen; a Lambertian irradiance has no
+    /// order 3). Not in the paper. Under small bright lights order 2 drops a few percent of
+    /// the irradiance (4.8% RMS under the procedural studio, 1.6% at order 4), but order 4
+    /// also fits part of the highlights: on the 32x32 `studio.exr` patchwork the relit error
+    /// rose from 11.4% to 14.8%, on the diffuse-only patchwork (192 px) it fell from 5.1% to
+    /// 3.0%. Default 2.
+    #[serde(default = "default_two")]
+    pub diffuse_init_order: usize,
     /// Pseudo-pairs that pull each point's relative specular albedo (§4.4, Fig. 4b)
     /// towards the common level ([`init::relative_specular_albedo`]; not in the paper): a
     /// point joined to the rest through one chain of crossings otherwise inherits its
@@ -212,6 +221,17 @@ pub struct Params {
     /// keeps it: at 0.3 the demo's relit error rose from 17.7% to 19.6% and the
     /// diffuse-only patchwork did not improve, so it is off until the lighting is better).
     pub specular_min_gain: f32,
+    /// Object-wide model selection (not in the paper): every albedo stage fits each
+    /// point with and without the specular term and keeps the term at every point only
+    /// where, summed over all the points fitted, it lowers the RMS residual of the
+    /// diffuse-only model by at least this fraction; otherwise `rho_s = 0` everywhere. A
+    /// nearly diffuse object otherwise grows broad spurious lobes (`rho_s` about 45 times
+    /// the truth's on the ratio-0.05 spheres under `studio.exr`) that relight as
+    /// highlights. One decision for the object, unlike [`Params::specular_min_gain`]'s per
+    /// point one, keeps the real, poorly fitted lobes of a glossy object (measured in
+    /// ARCHITECTURE.md). 0 turns it off; default 0.5.
+    #[serde(default = "default_specular_min_gain_global")]
+    pub specular_min_gain_global: f32,
     /// Strength of the prior on each point's split between diffuse and specular albedo
     /// ([`albedo::SplitPrior`]; not in the paper; 0 turns it off): the expected specular
     /// fraction is the median over the point and its nearest neighbours of the previous
@@ -280,6 +300,14 @@ fn no_kernel_cap() -> usize {
     usize::MAX
 }
 
+fn default_specular_min_gain_global() -> f32 {
+    0.5
+}
+
+fn default_two() -> usize {
+    2
+}
+
 fn default_footprint_scale() -> f32 {
     3.0
 }
@@ -326,8 +354,10 @@ impl Default for Params {
             refine_smoothness: 0.0,
             diffuse_init: true,
             diffuse_init_rounds: 8,
+            diffuse_init_order: 2,
             relative_albedo_prior_pairs: 2.0,
             specular_min_gain: 0.0,
+            specular_min_gain_global: default_specular_min_gain_global(),
             albedo_split_prior: 0.1,
             albedo_split_neighbours: 8,
             low_frequency_lighting: false,
@@ -522,6 +552,14 @@ fn thinned_observations(
 /// observation.
 type FittedAlbedo = (Vec3, Vec3, (f64, f64));
 
+/// One point's albedo fit: the model already chosen, or both for an object-wide choice.
+enum AlbedoChoice {
+    Chosen(Vec3, Vec3),
+    Both(albedo::AlbedoCandidates),
+}
+
+type PointAlbedoFit = (Vec<albedo::AlbedoObservation>, Vec<bool>, AlbedoChoice);
+
 /// The reconstruction driver.
 pub struct Solver<'a> {
     pub traces: &'a TraceSet,
@@ -612,7 +650,11 @@ impl<'a> Solver<'a> {
                         .collect()
                 })
                 .collect();
-            let fit = init::fit_diffuse(&per_point, self.params.diffuse_init_rounds);
+            let fit = init::fit_diffuse(
+                &per_point,
+                self.params.diffuse_init_rounds,
+                self.params.diffuse_init_order,
+            );
             self.progress.advance(1);
             fit
         } else {
@@ -1414,18 +1456,21 @@ impl<'a> Solver<'a> {
     /// observation under the current lighting (its share of eq. 5, over all valid frames),
     /// from the traces the fit evaluated, for the monotone guard.
     pub fn albedo_stage(&self, ck: &mut Checkpoint) -> Vec<Option<(f64, f64)>> {
-        self.albedo_stage_only(ck, None, 0)
+        self.albedo_stage_only(ck, None, 0, None).0
     }
 
     /// [`Solver::albedo_stage`] for the points `only` marks (all where `None`), on at most
     /// `cap` of each point's valid frames, evenly thinned (all where 0); the residuals are
-    /// over those frames.
+    /// over those frames. With [`Params::specular_min_gain_global`] the object-wide choice
+    /// of keeping the specular term is made over these points, or is `specular` where
+    /// given; it is returned with the residuals (`true` without the object-wide selection).
     fn albedo_stage_only(
         &self,
         ck: &mut Checkpoint,
         only: Option<&[bool]>,
         cap: usize,
-    ) -> Vec<Option<(f64, f64)>> {
+        specular: Option<bool>,
+    ) -> (Vec<Option<(f64, f64)>>, bool) {
         let tr = self.traces;
         let env = Lighting::new(Self::lighting_map(ck));
         self.progress
@@ -1433,7 +1478,8 @@ impl<'a> Solver<'a> {
         let irls = self.params.albedo_irls;
         let shadow = Self::albedo_shadowing(ck);
         let priors = self.split_priors(ck);
-        let out: Vec<Option<FittedAlbedo>> = ck
+        let global = self.params.specular_min_gain_global;
+        let fitted: Vec<Option<PointAlbedoFit>> = ck
             .points
             .par_iter()
             .enumerate()
@@ -1467,12 +1513,46 @@ impl<'a> Solver<'a> {
                         }
                     })
                     .collect();
-                let (d, s, _, _) = albedo::fit_albedo_selected(
-                    &obs,
-                    irls,
-                    self.params.specular_min_gain,
-                    priors[p],
-                );
+                let fit = if global > 0.0 {
+                    AlbedoChoice::Both(albedo::fit_albedo_candidates(&obs, irls, priors[p]))
+                } else {
+                    let (d, s, _, _) = albedo::fit_albedo_selected(
+                        &obs,
+                        irls,
+                        self.params.specular_min_gain,
+                        priors[p],
+                    );
+                    AlbedoChoice::Chosen(d, s)
+                };
+                Some((obs, facing, fit))
+            })
+            .collect();
+        // The object-wide model selection: one decision for every point fitted.
+        let specular = if let Some(given) = specular.filter(|_| global > 0.0) {
+            given
+        } else if global > 0.0 {
+            let (mut with, mut without) = (0.0f64, 0.0f64);
+            for (_, _, fit) in fitted.iter().flatten() {
+                if let AlbedoChoice::Both(c) = fit {
+                    with += c.squared_residual;
+                    without += c.diffuse_only_squared_residual;
+                }
+            }
+            albedo::specular_earns_its_place(with, without, global)
+        } else {
+            true
+        };
+        let out: Vec<Option<FittedAlbedo>> = fitted
+            .into_par_iter()
+            .map(|f| {
+                let (obs, facing, fit) = f?;
+                let (d, s) = match fit {
+                    AlbedoChoice::Chosen(d, s) => (d, s),
+                    AlbedoChoice::Both(c) => {
+                        let (d, s, _) = c.choose(specular);
+                        (d, s)
+                    }
+                };
                 let (mut r2, mut i2) = (0.0f64, 0.0f64);
                 for (o, &front) in obs.iter().zip(&facing) {
                     let l = if front {
@@ -1496,7 +1576,7 @@ impl<'a> Solver<'a> {
                 residuals.push(None);
             }
         }
-        residuals
+        (residuals, specular)
     }
 
     /// Each point's [`albedo::SplitPrior`] from the current materials: per channel the
@@ -1613,9 +1693,18 @@ impl<'a> Solver<'a> {
         }
         stats.seconds_ndf = t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let residuals = self.albedo_stage(ck);
-        if let Some(before) = before {
+        let (residuals, specular) = self.albedo_stage_only(ck, None, 0, None);
+        // Where the object-wide selection dropped the specular term, the previous
+        // materials (with lobes) are not candidates: the simpler model is chosen even
+        // though it fits a little worse.
+        if let Some(before) = before.filter(|_| specular) {
             stats.points_kept = self.keep_better_points_given(ck, &before, Some(&residuals));
+        }
+        if self.params.specular_min_gain_global > 0.0 {
+            self.progress.message(&format!(
+                "  albedo: object-wide selection {} the specular term",
+                if specular { "kept" } else { "dropped" }
+            ));
         }
         stats.seconds_albedo = t.elapsed().as_secs_f64();
         let t = Instant::now();
@@ -1737,7 +1826,7 @@ impl<'a> Solver<'a> {
             .collect();
         // 1. The neighbour's lobe with the point's own albedos.
         let cap = self.params.densify_observations;
-        let r_start = self.albedo_stage_only(&mut ck, None, cap);
+        let (r_start, specular) = self.albedo_stage_only(&mut ck, None, cap, None);
         let mut albedo_s = t.elapsed().as_secs_f64();
         // 2. Where that explains the trace clearly worse than it explains the solved
         //    point's own, the point's own lobe, then its albedos again.
@@ -1762,7 +1851,7 @@ impl<'a> Solver<'a> {
             self.refine_stage_only(&mut ck, sharp.as_ref(), Some(&refine));
             ndf_s = t.elapsed().as_secs_f64();
             let t = Instant::now();
-            let r_new = self.albedo_stage_only(&mut ck, Some(&refine), cap);
+            let (r_new, _) = self.albedo_stage_only(&mut ck, Some(&refine), cap, Some(specular));
             // 3. Whichever fits the point's trace better.
             for (p, ps) in ck.points.iter_mut().enumerate() {
                 if let (Some(a), Some(b)) = (r_start[p], r_new[p]) {

@@ -549,14 +549,18 @@ pub fn run(
             .iter()
             .map(|p| glam::Vec3::from_array(p.rho_d))
             .collect();
-        let diffuse =
-            super::init::DiffuseFit::of_lighting(&rho_d, truth_lighting).ok_or_else(|| {
-                crate::Error::Invalid(
-                    "init-true-diffuse: the true lighting has no diffuse part (a channel's \
+        let diffuse = super::init::DiffuseFit::of_lighting(
+            &rho_d,
+            truth_lighting,
+            solver.params.diffuse_init_order,
+        )
+        .ok_or_else(|| {
+            crate::Error::Invalid(
+                "init-true-diffuse: the true lighting has no diffuse part (a channel's \
                      mean is not positive)"
-                        .into(),
-                )
-            })?;
+                    .into(),
+            )
+        })?;
         let mut ck = solver.initialise_with(Some(diffuse))?;
         for it in 0..=solver.params.iterations {
             if it > 0 {
