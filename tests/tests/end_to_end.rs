@@ -376,6 +376,59 @@ fn the_monotone_guard_restores_exactly_the_materials_that_fit_worse() {
     assert_eq!(ck.points, start);
 }
 
+/// A Lambertian sphere under the studio map: once the specular term is dropped, the
+/// lighting fitted to the diffuse observations (`diffuse_only_lighting_n`) must give a
+/// uniform albedo (the Fig. 13 asks for 2%), where the lighting the
+/// initialisation left gives each point a bias that follows the normals it turned
+/// through.
+#[test]
+fn a_diffuse_sphere_gets_a_uniform_albedo_from_its_own_lighting() {
+    let (_mesh, _points, traces, _truth, _camera) = capture(
+        MaterialLayout::Homogeneous(MaterialParams {
+            rho_d: Vec3::new(0.6, 0.4, 0.3),
+            rho_s: Vec3::ZERO,
+            family: afm_core::synth::NdfFamily::Ggx,
+            roughness: 0.3,
+        }),
+        96,
+        60,
+    );
+    let spread = |lighting_n: usize| -> f32 {
+        let p = Params {
+            diffuse_only_lighting_n: lighting_n,
+            ..params()
+        };
+        let solver = Solver::new(&traces, p, &NoProgress);
+        let mut ck = solver.initialise().unwrap();
+        solver.iterate(&mut ck).unwrap();
+        let rho: Vec<Vec3> = ck
+            .points
+            .iter()
+            .filter(|p| p.seen)
+            .map(|p| {
+                assert_eq!(p.rho_s, [0.0; 3], "the specular term must be dropped");
+                Vec3::from_array(p.rho_d)
+            })
+            .collect();
+        // Relative RMS deviation from the mean, the worst channel.
+        let mean = rho.iter().copied().sum::<Vec3>() / rho.len() as f32;
+        let var = rho
+            .iter()
+            .map(|r| (*r / mean - Vec3::ONE).powf(2.0))
+            .sum::<Vec3>()
+            / rho.len() as f32;
+        var.max_element().sqrt()
+    };
+    let fitted = spread(8);
+    let left = spread(0);
+    eprintln!("diffuse albedo spread: {fitted:.4} with its own lighting, {left:.4} without");
+    assert!(fitted < 0.02, "albedo spread {fitted}");
+    assert!(
+        fitted < 0.5 * left,
+        "{fitted} against {left} without the fit"
+    );
+}
+
 #[test]
 fn the_residual_breakdown_finds_a_material_whose_data_is_ten_percent_brighter() {
     // Observations replaced by the forward model's own prediction at the truth, then those

@@ -134,6 +134,37 @@ pub fn fit_albedo_candidates(
     }
 }
 
+/// Fewest observations [`fit_diffuse_only`] keeps after its view cut; with fewer it uses
+/// them all.
+pub const MIN_DIFFUSE_ONLY_OBSERVATIONS: usize = 8;
+
+/// The diffuse albedo of a point whose specular term model selection dropped (not in the
+/// paper), fitted to the observations whose `cos_view` (`n . v`, one per observation) is
+/// at least `min_cos_view`, or to all of them where fewer than
+/// [`MIN_DIFFUSE_ONLY_OBSERVATIONS`] are (see
+/// [`crate::recon::Params::diffuse_only_min_cos_view`]). Returns `(rho_d, rms)`.
+pub fn fit_diffuse_only(
+    obs: &[AlbedoObservation],
+    cos_view: &[f32],
+    min_cos_view: f32,
+    irls_iterations: usize,
+) -> (Vec3, Vec3) {
+    debug_assert_eq!(obs.len(), cos_view.len());
+    let frontal = cos_view.iter().filter(|&&c| c >= min_cos_view).count();
+    let cut = frontal >= MIN_DIFFUSE_ONLY_OBSERVATIONS;
+    let rows: Vec<AlbedoObservation> = obs
+        .iter()
+        .zip(cos_view)
+        .filter(|(_, &c)| !cut || c >= min_cos_view)
+        .map(|(o, _)| AlbedoObservation {
+            specular_trace: Vec3::ZERO,
+            ..*o
+        })
+        .collect();
+    let (d, _, rms) = fit_albedo(&rows, irls_iterations);
+    (d, rms)
+}
+
 /// Whether a specular term earns its place: it lowers the RMS residual of the
 /// diffuse-only model (`squared_without`, a sum of squares) by at least `min_gain` (a
 /// fraction). Always where `min_gain <= 0`.
@@ -302,6 +333,42 @@ mod tests {
             (s.x - 2.0).abs() < 0.2 && (d.x - 0.4).abs() < 0.05,
             "rho_d {d} rho_s {s}"
         );
+    }
+
+    #[test]
+    fn the_diffuse_only_fit_leaves_out_grazing_views_that_mix_in_a_neighbour() {
+        // A diffuse point (albedo 0.3) whose grazing views (n . v < 0.5, a third of them)
+        // mix in 40% of a brighter neighbour (albedo 0.9), as a pixel that covers a long
+        // strip of surface does: a bias too smooth for the robust weights to reject.
+        let n = 90;
+        let cos_view: Vec<f32> = (0..n).map(|i| 0.1 + 0.9 * i as f32 / n as f32).collect();
+        let obs: Vec<AlbedoObservation> = cos_view
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| {
+                let e = 0.6 + 0.3 * (0.2 * i as f32).cos();
+                let rho = if c < 0.5 { 0.6 * 0.3 + 0.4 * 0.9 } else { 0.3 };
+                AlbedoObservation {
+                    observed: Vec3::splat(rho * e),
+                    diffuse_trace: Vec3::splat(e),
+                    specular_trace: Vec3::splat(0.2 * e * e),
+                }
+            })
+            .collect();
+        let (cut, _) = fit_diffuse_only(&obs, &cos_view, 0.5, 4);
+        assert!((cut.x - 0.3).abs() < 1e-4, "{cut}");
+        // Every view: what the candidates' diffuse-only model (the one model selection
+        // compares) fits.
+        let (all, _) = fit_diffuse_only(&obs, &cos_view, 0.0, 4);
+        assert!(
+            all.x > 0.31,
+            "the grazing views must bias the uncut fit: {all}"
+        );
+        let candidates = fit_albedo_candidates(&obs, 4, None);
+        assert_eq!(candidates.diffuse_only_rho_d, all);
+        // With fewer than MIN_DIFFUSE_ONLY_OBSERVATIONS frontal views every view is used.
+        let (few, _) = fit_diffuse_only(&obs, &cos_view, 0.99, 4);
+        assert_eq!(few, all);
     }
 
     #[test]

@@ -20,6 +20,7 @@
 
 pub mod albedo;
 pub mod densify;
+pub mod diffuse_lighting;
 pub mod edges;
 pub mod init;
 pub mod lighting;
@@ -232,6 +233,20 @@ pub struct Params {
     /// ARCHITECTURE.md). 0 turns it off; default 0.5.
     #[serde(default = "default_specular_min_gain_global")]
     pub specular_min_gain_global: f32,
+    /// Where that selection drops the specular term, each point's diffuse albedo is fitted
+    /// to the views with `n . v` at least this (not in the paper; 0 uses every view; a
+    /// point with fewer than [`albedo::MIN_DIFFUSE_ONLY_OBSERVATIONS`] such views uses
+    /// them all). At grazing views a pixel covers a long strip of surface, so a point's
+    /// sample mixes its neighbours' albedos and a range of normals. Measured in
+    /// ARCHITECTURE.md. Checkpoints written before this key ran with 0.
+    #[serde(default)]
+    pub diffuse_only_min_cos_view: f32,
+    /// Where that selection drops the specular term, the lighting is fitted to the
+    /// diffuse observations as a non-negative cube map of this many texels per edge
+    /// ([`diffuse_lighting`]; not in the paper; 0 keeps the lighting the initialisation
+    /// left). Measured in ARCHITECTURE.md. Checkpoints written before this key ran with 0.
+    #[serde(default)]
+    pub diffuse_only_lighting_n: usize,
     /// Strength of the prior on each point's split between diffuse and specular albedo
     /// ([`albedo::SplitPrior`]; not in the paper; 0 turns it off): the expected specular
     /// fraction is the median over the point and its nearest neighbours of the previous
@@ -365,6 +380,8 @@ impl Default for Params {
             albedo_irls: 4,
             min_observations: 8,
             monotone_materials: true,
+            diffuse_only_min_cos_view: 0.5,
+            diffuse_only_lighting_n: 8,
             solve_points: 1024,
             densify_refine_ratio: default_densify_refine_ratio(),
             densify_observations: 80,
@@ -558,7 +575,8 @@ enum AlbedoChoice {
     Both(albedo::AlbedoCandidates),
 }
 
-type PointAlbedoFit = (Vec<albedo::AlbedoObservation>, Vec<bool>, AlbedoChoice);
+/// A point's observations, `n . v` of each, and its fit.
+type PointAlbedoFit = (Vec<albedo::AlbedoObservation>, Vec<f32>, AlbedoChoice);
 
 /// The reconstruction driver.
 pub struct Solver<'a> {
@@ -642,12 +660,7 @@ impl<'a> Solver<'a> {
                     }
                     let frames: Vec<usize> =
                         (0..nf).filter(|&f| tr.valid[tr.index(p, f)]).collect();
-                    let stride = frames.len().div_ceil(64).max(1);
-                    frames
-                        .iter()
-                        .step_by(stride)
-                        .map(|&f| (tr.normal_world(p, f), tr.radiance[tr.index(p, f)]))
-                        .collect()
+                    self.normal_radiance_samples(p, &frames, 64)
                 })
                 .collect();
             let fit = init::fit_diffuse(
@@ -875,6 +888,88 @@ impl<'a> Solver<'a> {
             p.rho_d = (Vec3::from_array(p.rho_d) / s).to_array();
             p.rho_s = (Vec3::from_array(p.rho_s) / s).to_array();
         }
+    }
+
+    /// Point `p`'s `(world normal, radiance)` at `frames`, evenly thinned to at most
+    /// `at_most`.
+    fn normal_radiance_samples(
+        &self,
+        p: usize,
+        frames: &[usize],
+        at_most: usize,
+    ) -> Vec<(Vec3, Vec3)> {
+        let tr = self.traces;
+        let stride = frames.len().div_ceil(at_most.max(1)).max(1);
+        frames
+            .iter()
+            .step_by(stride)
+            .map(|&f| (tr.normal_world(p, f), tr.radiance[tr.index(p, f)]))
+            .collect()
+    }
+
+    /// A diffuse-only object's lighting ([`diffuse_lighting`]) and every point's albedo
+    /// under it: the points' frontal views (as [`albedo::fit_diffuse_only`] takes them),
+    /// at most 12,000 in all, evenly thinned.
+    fn fit_diffuse_only_lighting(&self, ck: &mut Checkpoint) {
+        const MAX_ROWS: usize = 12_000;
+        let tr = self.traces;
+        let min_cos = self.params.diffuse_only_min_cos_view;
+        let seen: Vec<usize> = (0..ck.points.len())
+            .filter(|&p| ck.points[p].seen)
+            .collect();
+        if seen.is_empty() {
+            return;
+        }
+        let per_point = (MAX_ROWS / seen.len()).max(4);
+        let point_stride = (seen.len() * per_point).div_ceil(MAX_ROWS).max(1);
+        let mut take = vec![false; ck.points.len()];
+        for &p in seen.iter().step_by(point_stride) {
+            take[p] = true;
+        }
+        let obs: Vec<diffuse_lighting::PointObservations> = (0..ck.points.len())
+            .into_par_iter()
+            .map(|p| {
+                if !take[p] {
+                    return Vec::new();
+                }
+                let frames: Vec<usize> = (0..tr.n_frames())
+                    .filter(|&f| tr.valid[tr.index(p, f)])
+                    .collect();
+                let cos = |f: usize| tr.normal_world(p, f).dot(tr.view_world(p, f));
+                let frontal: Vec<usize> = frames
+                    .iter()
+                    .copied()
+                    .filter(|&f| cos(f) >= min_cos)
+                    .collect();
+                let frames = if frontal.len() >= albedo::MIN_DIFFUSE_ONLY_OBSERVATIONS {
+                    frontal
+                } else {
+                    frames
+                };
+                self.normal_radiance_samples(p, &frames, per_point)
+            })
+            .collect();
+        let rho: Vec<Vec3> = ck
+            .points
+            .iter()
+            .map(|p| Vec3::from_array(p.rho_d))
+            .collect();
+        let t = Instant::now();
+        let Some((env, _, stats)) =
+            diffuse_lighting::solve(&obs, &rho, self.params.diffuse_only_lighting_n, 4)
+        else {
+            return;
+        };
+        self.set_lighting(ck, env);
+        self.albedo_stage_only(ck, None, 0, Some(false));
+        self.progress.message(&format!(
+            "  diffuse-only lighting: {} texels per edge, {} rows, RMS residual {:.4} -> {:.4}, {:.1}s",
+            self.params.diffuse_only_lighting_n,
+            stats.rows,
+            stats.rms_before,
+            stats.rms_after,
+            t.elapsed().as_secs_f64()
+        ));
     }
 
     /// The checkpoint's lighting as a cube map.
@@ -1479,6 +1574,7 @@ impl<'a> Solver<'a> {
         let shadow = Self::albedo_shadowing(ck);
         let priors = self.split_priors(ck);
         let global = self.params.specular_min_gain_global;
+        let min_cos_view = self.params.diffuse_only_min_cos_view;
         let fitted: Vec<Option<PointAlbedoFit>> = ck
             .points
             .par_iter()
@@ -1491,7 +1587,7 @@ impl<'a> Solver<'a> {
                 let m = Self::material(ps, shadow);
                 // Frames seen from behind the surface (never valid in practice) predict 0,
                 // as `Prefiltered::eval_one` does.
-                let mut facing = Vec::new();
+                let mut cos_view = Vec::new();
                 let frames: Vec<usize> = (0..tr.n_frames())
                     .filter(|&f| tr.valid[tr.index(p, f)])
                     .collect();
@@ -1505,7 +1601,7 @@ impl<'a> Solver<'a> {
                     .map(|&f| {
                         let n = tr.normal_world(p, f);
                         let v = tr.view_world(p, f);
-                        facing.push(n.dot(v) > 0.0);
+                        cos_view.push(n.dot(v));
                         albedo::AlbedoObservation {
                             observed: tr.radiance[tr.index(p, f)],
                             diffuse_trace: env.irradiance(n) / std::f32::consts::PI,
@@ -1524,38 +1620,42 @@ impl<'a> Solver<'a> {
                     );
                     AlbedoChoice::Chosen(d, s)
                 };
-                Some((obs, facing, fit))
+                Some((obs, cos_view, fit))
             })
             .collect();
         // The object-wide model selection: one decision for every point fitted.
-        let specular = if let Some(given) = specular.filter(|_| global > 0.0) {
-            given
-        } else if global > 0.0 {
-            let (mut with, mut without) = (0.0f64, 0.0f64);
-            for (_, _, fit) in fitted.iter().flatten() {
-                if let AlbedoChoice::Both(c) = fit {
-                    with += c.squared_residual;
-                    without += c.diffuse_only_squared_residual;
+        let specular = match specular {
+            _ if global <= 0.0 => true,
+            Some(given) => given,
+            None => {
+                let (mut with, mut without) = (0.0f64, 0.0f64);
+                for (_, _, fit) in fitted.iter().flatten() {
+                    if let AlbedoChoice::Both(c) = fit {
+                        with += c.squared_residual;
+                        without += c.diffuse_only_squared_residual;
+                    }
                 }
+                albedo::specular_earns_its_place(with, without, global)
             }
-            albedo::specular_earns_its_place(with, without, global)
-        } else {
-            true
         };
         let out: Vec<Option<FittedAlbedo>> = fitted
             .into_par_iter()
             .map(|f| {
-                let (obs, facing, fit) = f?;
+                let (obs, cos_view, fit) = f?;
                 let (d, s) = match fit {
                     AlbedoChoice::Chosen(d, s) => (d, s),
+                    AlbedoChoice::Both(_) if !specular && min_cos_view > 0.0 => {
+                        let (d, _) = albedo::fit_diffuse_only(&obs, &cos_view, min_cos_view, irls);
+                        (d, Vec3::ZERO)
+                    }
                     AlbedoChoice::Both(c) => {
                         let (d, s, _) = c.choose(specular);
                         (d, s)
                     }
                 };
                 let (mut r2, mut i2) = (0.0f64, 0.0f64);
-                for (o, &front) in obs.iter().zip(&facing) {
-                    let l = if front {
+                for (o, &cos) in obs.iter().zip(&cos_view) {
+                    let l = if cos > 0.0 {
                         d * o.diffuse_trace + s * o.specular_trace
                     } else {
                         Vec3::ZERO
@@ -1705,6 +1805,9 @@ impl<'a> Solver<'a> {
                 "  albedo: object-wide selection {} the specular term",
                 if specular { "kept" } else { "dropped" }
             ));
+        }
+        if !specular && self.params.diffuse_only_lighting_n > 0 {
+            self.fit_diffuse_only_lighting(ck);
         }
         stats.seconds_albedo = t.elapsed().as_secs_f64();
         let t = Instant::now();
