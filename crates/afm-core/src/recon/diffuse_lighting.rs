@@ -27,15 +27,17 @@ use crate::cubemap::{CubeGeometry, CubeMap};
 use crate::nnls::nnls_normal;
 use glam::Vec3;
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 
 /// One point's observations: `(world normal, radiance)`.
 pub type PointObservations = Vec<(Vec3, Vec3)>;
 
 /// What [`solve`] did.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct DiffuseLightingStats {
     pub rows: usize,
-    /// RMS residual (luminance-free, over the three channels) at the start and the end.
+    /// RMS residual over the three channels (radiance units) after the first lighting
+    /// solve and at the end.
     pub rms_before: f64,
     pub rms_after: f64,
 }

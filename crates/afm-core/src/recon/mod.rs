@@ -436,6 +436,10 @@ pub struct IterationStats {
     /// ([`Params::monotone_materials`]).
     #[serde(default)]
     pub points_kept: usize,
+    /// The lighting fitted to a diffuse-only object's observations
+    /// ([`Params::diffuse_only_lighting_n`]), where this iteration fitted one.
+    #[serde(default)]
+    pub diffuse_only_lighting: Option<diffuse_lighting::DiffuseLightingStats>,
 }
 
 /// The per-point unknowns.
@@ -910,7 +914,10 @@ impl<'a> Solver<'a> {
     /// A diffuse-only object's lighting ([`diffuse_lighting`]) and every point's albedo
     /// under it: the points' frontal views (as [`albedo::fit_diffuse_only`] takes them),
     /// at most 12,000 in all, evenly thinned.
-    fn fit_diffuse_only_lighting(&self, ck: &mut Checkpoint) {
+    fn fit_diffuse_only_lighting(
+        &self,
+        ck: &mut Checkpoint,
+    ) -> Option<diffuse_lighting::DiffuseLightingStats> {
         const MAX_ROWS: usize = 12_000;
         let tr = self.traces;
         let min_cos = self.params.diffuse_only_min_cos_view;
@@ -918,7 +925,7 @@ impl<'a> Solver<'a> {
             .filter(|&p| ck.points[p].seen)
             .collect();
         if seen.is_empty() {
-            return;
+            return None;
         }
         let per_point = (MAX_ROWS / seen.len()).max(4);
         let point_stride = (seen.len() * per_point).div_ceil(MAX_ROWS).max(1);
@@ -955,11 +962,8 @@ impl<'a> Solver<'a> {
             .map(|p| Vec3::from_array(p.rho_d))
             .collect();
         let t = Instant::now();
-        let Some((env, _, stats)) =
-            diffuse_lighting::solve(&obs, &rho, self.params.diffuse_only_lighting_n, 4)
-        else {
-            return;
-        };
+        let (env, _, stats) =
+            diffuse_lighting::solve(&obs, &rho, self.params.diffuse_only_lighting_n, 4)?;
         self.set_lighting(ck, env);
         self.albedo_stage_only(ck, None, 0, Some(false));
         self.progress.message(&format!(
@@ -970,6 +974,7 @@ impl<'a> Solver<'a> {
             stats.rms_after,
             t.elapsed().as_secs_f64()
         ));
+        Some(stats)
     }
 
     /// The checkpoint's lighting as a cube map.
@@ -1807,7 +1812,7 @@ impl<'a> Solver<'a> {
             ));
         }
         if !specular && self.params.diffuse_only_lighting_n > 0 {
-            self.fit_diffuse_only_lighting(ck);
+            stats.diffuse_only_lighting = self.fit_diffuse_only_lighting(ck);
         }
         stats.seconds_albedo = t.elapsed().as_secs_f64();
         let t = Instant::now();
@@ -1932,14 +1937,17 @@ impl<'a> Solver<'a> {
         let (r_start, specular) = self.albedo_stage_only(&mut ck, None, cap, None);
         let mut albedo_s = t.elapsed().as_secs_f64();
         // 2. Where that explains the trace clearly worse than it explains the solved
-        //    point's own, the point's own lobe, then its albedos again.
+        //    point's own, the point's own lobe, then its albedos again (not where the
+        //    object-wide selection dropped the lobes).
         let relative = |r: Option<(f64, f64)>| r.map(|(r2, i2)| r2 / i2.max(1e-30));
         let ratio = self.params.densify_refine_ratio as f64;
         let refine: Vec<bool> = (0..tr.n_points())
             .map(|p| {
                 let own = relative(r_start[p]);
                 let solved = relative(r_start[subset[near[p]]]);
-                self.params.refine && matches!((own, solved), (Some(o), Some(s)) if o > ratio * s)
+                self.params.refine
+                    && specular
+                    && matches!((own, solved), (Some(o), Some(s)) if o > ratio * s)
             })
             .collect();
         let refined = refine.iter().filter(|r| **r).count();
