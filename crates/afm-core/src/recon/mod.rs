@@ -1634,11 +1634,26 @@ impl<'a> Solver<'a> {
             Some(given) => given,
             None => {
                 let (mut with, mut without) = (0.0f64, 0.0f64);
+                let mut gains = Vec::new();
                 for (_, _, fit) in fitted.iter().flatten() {
                     if let AlbedoChoice::Both(c) = fit {
                         with += c.squared_residual;
                         without += c.diffuse_only_squared_residual;
+                        if c.diffuse_only_squared_residual > 0.0 {
+                            gains.push(
+                                1.0 - (c.squared_residual / c.diffuse_only_squared_residual).sqrt()
+                                    as f32,
+                            );
+                        }
                     }
+                }
+                if without > 0.0 {
+                    self.progress.message(&format!(
+                        "  albedo: the specular term lowers the RMS residual by {:.1}% (median point {:.1}%; needed {:.0}%)",
+                        100.0 * (1.0 - (with / without).sqrt()),
+                        100.0 * percentile(gains, 0.5),
+                        100.0 * global
+                    ));
                 }
                 albedo::specular_earns_its_place(with, without, global)
             }
