@@ -138,6 +138,18 @@ pub fn fit_albedo_candidates(
 /// them all.
 pub const MIN_DIFFUSE_ONLY_OBSERVATIONS: usize = 8;
 
+/// Which of a point's views (by `n . v`) a diffuse-only fit uses: those with `cos_view`
+/// at least `min_cos_view`, or all of them where fewer than
+/// [`MIN_DIFFUSE_ONLY_OBSERVATIONS`] are.
+pub fn frontal_views(cos_view: &[f32], min_cos_view: f32) -> Vec<bool> {
+    let frontal = cos_view.iter().filter(|&&c| c >= min_cos_view).count();
+    let cut = frontal >= MIN_DIFFUSE_ONLY_OBSERVATIONS;
+    cos_view
+        .iter()
+        .map(|&c| !cut || c >= min_cos_view)
+        .collect()
+}
+
 /// The diffuse albedo of a point whose specular term model selection dropped (not in the
 /// paper), fitted to the observations whose `cos_view` (`n . v`, one per observation) is
 /// at least `min_cos_view`, or to all of them where fewer than
@@ -150,12 +162,11 @@ pub fn fit_diffuse_only(
     irls_iterations: usize,
 ) -> (Vec3, Vec3) {
     debug_assert_eq!(obs.len(), cos_view.len());
-    let frontal = cos_view.iter().filter(|&&c| c >= min_cos_view).count();
-    let cut = frontal >= MIN_DIFFUSE_ONLY_OBSERVATIONS;
+    let keep = frontal_views(cos_view, min_cos_view);
     let rows: Vec<AlbedoObservation> = obs
         .iter()
-        .zip(cos_view)
-        .filter(|(_, &c)| !cut || c >= min_cos_view)
+        .zip(keep)
+        .filter(|(_, k)| *k)
         .map(|(o, _)| AlbedoObservation {
             specular_trace: Vec3::ZERO,
             ..*o

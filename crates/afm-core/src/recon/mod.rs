@@ -912,7 +912,8 @@ impl<'a> Solver<'a> {
     }
 
     /// A diffuse-only object's lighting ([`diffuse_lighting`]) and every point's albedo
-    /// under it: the points' frontal views (as [`albedo::fit_diffuse_only`] takes them),
+    /// under it: the points' frontal views ([`albedo::frontal_views`], as
+    /// [`albedo::fit_diffuse_only`] takes them),
     /// at most 12,000 in all, evenly thinned.
     fn fit_diffuse_only_lighting(
         &self,
@@ -942,17 +943,16 @@ impl<'a> Solver<'a> {
                 let frames: Vec<usize> = (0..tr.n_frames())
                     .filter(|&f| tr.valid[tr.index(p, f)])
                     .collect();
-                let cos = |f: usize| tr.normal_world(p, f).dot(tr.view_world(p, f));
-                let frontal: Vec<usize> = frames
+                let cos: Vec<f32> = frames
                     .iter()
-                    .copied()
-                    .filter(|&f| cos(f) >= min_cos)
+                    .map(|&f| tr.normal_world(p, f).dot(tr.view_world(p, f)))
                     .collect();
-                let frames = if frontal.len() >= albedo::MIN_DIFFUSE_ONLY_OBSERVATIONS {
-                    frontal
-                } else {
-                    frames
-                };
+                let keep = albedo::frontal_views(&cos, min_cos);
+                let frames: Vec<usize> = frames
+                    .into_iter()
+                    .zip(keep)
+                    .filter_map(|(f, k)| k.then_some(f))
+                    .collect();
                 self.normal_radiance_samples(p, &frames, per_point)
             })
             .collect();
