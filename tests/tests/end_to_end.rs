@@ -84,6 +84,16 @@ fn params() -> Params {
     }
 }
 
+/// The initialisation and every iteration of the alternation, as `afm reconstruct` runs
+/// them (the object-wide selection is made after the last).
+fn alternate(solver: &Solver) -> afm_core::recon::Checkpoint {
+    let mut ck = solver.initialise().unwrap();
+    while ck.iteration < solver.params.iterations && !ck.converged {
+        solver.iterate(&mut ck).unwrap();
+    }
+    ck
+}
+
 #[test]
 fn reconstruction_lowers_the_objective_and_resumes_to_the_same_result() {
     let (mesh, points, traces, truth, camera) = small_capture();
@@ -399,8 +409,7 @@ fn a_diffuse_sphere_gets_a_uniform_albedo_from_its_own_lighting() {
             ..params()
         };
         let solver = Solver::new(&traces, p, &NoProgress);
-        let mut ck = solver.initialise().unwrap();
-        solver.iterate(&mut ck).unwrap();
+        let ck = alternate(&solver);
         let rho: Vec<Vec3> = ck
             .points
             .iter()
@@ -567,18 +576,18 @@ fn an_initialisation_given_the_true_diffuse_part_keeps_its_albedos_up_to_one_sca
 #[test]
 fn the_object_wide_model_selection_drops_the_lobes_of_a_diffuse_sphere_only() {
     // A Lambertian sphere: the albedo fit finds spurious broad lobes that take part of the
-    // diffuse shading; with the object-wide selection (`specular_min_gain_global`) the
-    // specular term must go at every point. On the patchwork, whose metal's highlights
-    // the specular term explains, it must stay.
+    // diffuse shading; with the object-wide selection (`specular_min_gain_global`, made
+    // after the alternation by `specular_min_gain_own_lighting`) the specular term must go
+    // at every point. On the patchwork, whose metal's highlights the specular term
+    // explains, it must stay.
     let solve = |capture: &Capture, gain: f32| -> Vec<[f32; 3]> {
         let p = Params {
             specular_min_gain_global: gain,
             ..params()
         };
         let solver = Solver::new(&capture.2, p, &NoProgress);
-        let mut ck = solver.initialise().unwrap();
-        solver.iterate(&mut ck).unwrap();
-        ck.points
+        alternate(&solver)
+            .points
             .iter()
             .filter(|p| p.seen)
             .map(|p| p.rho_s)
@@ -616,4 +625,54 @@ fn the_object_wide_model_selection_drops_the_lobes_of_a_diffuse_sphere_only() {
         lobed(&patchwork),
         patchwork.len()
     );
+}
+
+/// A textured sphere with a real glossy coat (a checker of two diffuse albedos under a GGX
+/// 0.15 lobe, as on Spot): the object-wide selection, made against a diffuse model under
+/// its own lighting (`specular_min_gain_own_lighting`), must keep the coat, where it drops
+/// the lobes of a Lambertian sphere
+/// (`the_object_wide_model_selection_drops_the_lobes_of_a_diffuse_sphere_only`).
+#[test]
+fn a_textured_sphere_keeps_its_real_coat() {
+    let (a, b) = (Vec3::new(0.7, 0.5, 0.35), Vec3::new(0.15, 0.2, 0.3));
+    let texels: Vec<Vec3> = (0..64)
+        .map(|i| if (i % 8 + i / 8) % 2 == 0 { a } else { b })
+        .collect();
+    let (_mesh, _points, traces, _truth, _camera) = capture(
+        MaterialLayout::DiffuseTexture {
+            width: 8,
+            height: 8,
+            texels,
+            coat: MaterialParams {
+                rho_d: Vec3::ZERO,
+                rho_s: Vec3::splat(2.0),
+                family: afm_core::synth::NdfFamily::Ggx,
+                roughness: 0.15,
+            },
+        },
+        96,
+        60,
+    );
+    let decide = |own: f32| {
+        let p = Params {
+            specular_min_gain_own_lighting: own,
+            ..params()
+        };
+        let solver = Solver::new(&traces, p, &NoProgress);
+        let ck = alternate(&solver);
+        let h = ck.history.last().unwrap().clone();
+        let coated = ck
+            .points
+            .iter()
+            .filter(|p| p.seen && p.rho_s.iter().sum::<f32>() > 0.0)
+            .count();
+        eprintln!(
+            "own {own}: kept {:?}, gain {:?}, {coated} coated points",
+            h.specular_kept, h.specular_gain_own_lighting
+        );
+        (h.specular_kept, coated)
+    };
+    let (kept, coated) = decide(Params::default().specular_min_gain_own_lighting);
+    assert_eq!(kept, Some(true));
+    assert!(coated > 100, "{coated} points with a coat");
 }

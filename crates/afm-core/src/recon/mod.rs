@@ -230,9 +230,28 @@ pub struct Params {
     /// the truth's on the ratio-0.05 spheres under `studio.exr`) that relight as
     /// highlights. One decision for the object, unlike [`Params::specular_min_gain`]'s per
     /// point one, keeps the real, poorly fitted lobes of a glossy object (measured in
-    /// ARCHITECTURE.md). 0 turns it off; default 0.5.
+    /// ARCHITECTURE.md). 0 turns it off; default 0.5. With
+    /// [`Params::specular_min_gain_own_lighting`] (the default) the decision is made once,
+    /// after the alternation, by that rule instead, and this value only turns it on.
     #[serde(default = "default_specular_min_gain_global")]
     pub specular_min_gain_global: f32,
+    /// The object-wide selection made once, after the alternation, against a diffuse-only
+    /// model under a lighting of its own (not in the paper; 0 turns it off and
+    /// [`Params::specular_min_gain_global`] decides in every albedo stage instead). The
+    /// alternation keeps the specular term; after the last iteration a diffuse-only model
+    /// is given its own lighting ([`Params::diffuse_only_lighting_n`]) and its albedos
+    /// under it, and it replaces the result unless the specular term lowers its RMS
+    /// residual in eq. 5's objective ([`Solver::objective`]) by at least this fraction.
+    /// Compared under the specular model's lighting in every albedo stage, a diffuse model
+    /// also pays for that lighting's errors, and the first lighting of a textured object is
+    /// poor: Spot's real coat (GGX 0.15, `rho_s` 2 over its texture) gains only 27.9%
+    /// there in the first iteration, a ratio-0.05 sphere 26.9%, and the coat was dropped.
+    /// After the alternation, against the diffuse model under its own lighting, Spot's coat
+    /// gains 32.0% and the spurious lobes of the ratio-0.05 spheres under `studio.exr`
+    /// 15.5-22.2%; default 0.27, between the two. Measured in ARCHITECTURE.md. Checkpoints
+    /// written before this key ran with 0.
+    #[serde(default)]
+    pub specular_min_gain_own_lighting: f32,
     /// Where that selection drops the specular term, each point's diffuse albedo is fitted
     /// to the views with `n . v` at least this (not in the paper; 0 uses every view; a
     /// point with fewer than [`albedo::MIN_DIFFUSE_ONLY_OBSERVATIONS`] such views uses
@@ -373,6 +392,7 @@ impl Default for Params {
             relative_albedo_prior_pairs: 2.0,
             specular_min_gain: 0.0,
             specular_min_gain_global: default_specular_min_gain_global(),
+            specular_min_gain_own_lighting: 0.27,
             albedo_split_prior: 0.1,
             albedo_split_neighbours: 8,
             low_frequency_lighting: false,
@@ -440,6 +460,16 @@ pub struct IterationStats {
     /// ([`Params::diffuse_only_lighting_n`]), where this iteration fitted one.
     #[serde(default)]
     pub diffuse_only_lighting: Option<diffuse_lighting::DiffuseLightingStats>,
+    /// The object-wide selection's decision ([`Params::specular_min_gain_global`]): whether
+    /// the specular term was kept (`None` without the selection, or in checkpoints written
+    /// before this key).
+    #[serde(default)]
+    pub specular_kept: Option<bool>,
+    /// The specular term's RMS gain in eq. 5's objective over a diffuse-only model under
+    /// its own lighting ([`Params::specular_min_gain_own_lighting`]), where this iteration
+    /// measured it.
+    #[serde(default)]
+    pub specular_gain_own_lighting: Option<f64>,
 }
 
 /// The per-point unknowns.
@@ -975,6 +1005,63 @@ impl<'a> Solver<'a> {
             t.elapsed().as_secs_f64()
         ));
         Some(stats)
+    }
+
+    /// Whether the object-wide selection is made once, after the alternation, against a
+    /// diffuse-only model under its own lighting ([`Params::specular_min_gain_own_lighting`])
+    /// rather than in every albedo stage under the current lighting.
+    fn selection_deferred(&self) -> bool {
+        self.params.specular_min_gain_global > 0.0
+            && self.params.specular_min_gain_own_lighting > 0.0
+            && self.params.diffuse_only_lighting_n > 0
+    }
+
+    /// The deferred object-wide selection ([`Params::specular_min_gain_own_lighting`]),
+    /// after the last iteration: a diffuse-only model gets a lighting of its own and its
+    /// albedos under it ([`Solver::fit_diffuse_only_lighting`]), and it replaces the
+    /// alternation's result unless the specular term lowers its RMS residual in eq. 5's
+    /// objective by the fraction asked. Records the decision, the gain and the fit in
+    /// `stats` (its objective becomes the chosen model's).
+    fn select_model(&self, ck: &mut Checkpoint, stats: &mut IterationStats) {
+        let mut diffuse = ck.clone();
+        for p in &mut diffuse.points {
+            p.rho_s = [0.0; 3];
+        }
+        let Some(lit) = self.fit_diffuse_only_lighting(&mut diffuse) else {
+            stats.specular_kept = Some(true);
+            return;
+        };
+        let with = stats.objective;
+        let without = self.objective(&diffuse);
+        let gain = if without > 0.0 {
+            1.0 - (with / without).sqrt()
+        } else {
+            0.0
+        };
+        let min_gain = self.params.specular_min_gain_own_lighting;
+        let keep = albedo::specular_earns_its_place(with, without, min_gain);
+        self.progress.message(&format!(
+            "  object-wide selection: against a diffuse model under its own lighting the specular term lowers eq. 5's RMS residual by {:.1}% ({with:.5} against {without:.5}; needed {:.0}%): {}",
+            100.0 * gain,
+            100.0 * min_gain,
+            if keep { "kept" } else { "dropped" }
+        ));
+        stats.specular_kept = Some(keep);
+        stats.specular_gain_own_lighting = Some(gain);
+        if !keep {
+            ck.points = diffuse.points;
+            ck.lighting = diffuse.lighting;
+            ck.lighting_n = diffuse.lighting_n;
+            stats.diffuse_only_lighting = Some(lit);
+            stats.objective = without;
+        }
+    }
+
+    /// The object-wide selection's decision in the last iteration (`None` before the first,
+    /// without the selection, or from a checkpoint written before it was recorded: the
+    /// albedo stage then decides afresh).
+    fn specular_decision(ck: &Checkpoint) -> Option<bool> {
+        ck.history.last().and_then(|h| h.specular_kept)
     }
 
     /// The checkpoint's lighting as a cube map.
@@ -1813,14 +1900,16 @@ impl<'a> Solver<'a> {
         }
         stats.seconds_ndf = t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let (residuals, specular) = self.albedo_stage_only(ck, None, 0, None);
+        // With the selection deferred to the last iteration, the alternation keeps the term.
+        let given = self.selection_deferred().then_some(true);
+        let (residuals, specular) = self.albedo_stage_only(ck, None, 0, given);
         // Where the object-wide selection dropped the specular term, the previous
         // materials (with lobes) are not candidates: the simpler model is chosen even
         // though it fits a little worse.
         if let Some(before) = before.filter(|_| specular) {
             stats.points_kept = self.keep_better_points_given(ck, &before, Some(&residuals));
         }
-        if self.params.specular_min_gain_global > 0.0 {
+        if self.params.specular_min_gain_global > 0.0 && given.is_none() {
             self.progress.message(&format!(
                 "  albedo: object-wide selection {} the specular term",
                 if specular { "kept" } else { "dropped" }
@@ -1841,6 +1930,9 @@ impl<'a> Solver<'a> {
                 lf.rows, lf.rms_before, lf.rms_after
             ));
             self.set_lighting(ck, env);
+        }
+        if self.params.specular_min_gain_global > 0.0 && given.is_none() {
+            stats.specular_kept = Some(specular);
         }
         stats.seconds_lighting = t.elapsed().as_secs_f64();
         stats.lighting_levels = levels;
@@ -1882,6 +1974,12 @@ impl<'a> Solver<'a> {
         ];
         if it >= 2 && stats.relative_change < self.params.convergence_tol {
             ck.converged = true;
+        }
+        if given.is_some() && (ck.converged || it >= self.params.iterations) {
+            let t = Instant::now();
+            self.select_model(ck, &mut stats);
+            stats.seconds_albedo += t.elapsed().as_secs_f64();
+            ck.seconds.albedo += t.elapsed().as_secs_f64();
         }
         self.progress.message(&format!(
             "iteration {it}: objective {:.5} (change {:.2}%), {} points crossed {} edge texels, {} kept their material, NDF {:.1}s albedo {:.1}s lighting {:.1}s",
@@ -1949,7 +2047,8 @@ impl<'a> Solver<'a> {
             .collect();
         // 1. The neighbour's lobe with the point's own albedos.
         let cap = self.params.densify_observations;
-        let (r_start, specular) = self.albedo_stage_only(&mut ck, None, cap, None);
+        let decided = Self::specular_decision(coarse);
+        let (r_start, specular) = self.albedo_stage_only(&mut ck, None, cap, decided);
         let mut albedo_s = t.elapsed().as_secs_f64();
         // 2. Where that explains the trace clearly worse than it explains the solved
         //    point's own, the point's own lobe, then its albedos again (not where the
@@ -2016,7 +2115,8 @@ impl<'a> Solver<'a> {
     pub fn finish(&self, mut ck: Checkpoint, edges: CubeMap) -> Reconstruction {
         let t = Instant::now();
         if ck.iteration > 0 {
-            self.albedo_stage(&mut ck);
+            let specular = Self::specular_decision(&ck);
+            self.albedo_stage_only(&mut ck, None, 0, specular);
         }
         ck.seconds.albedo += t.elapsed().as_secs_f64();
         self.reconstruction(ck, edges)
