@@ -653,26 +653,20 @@ fn a_textured_sphere_keeps_its_real_coat() {
         96,
         60,
     );
-    let decide = |own: f32| {
-        let p = Params {
-            specular_min_gain_own_lighting: own,
-            ..params()
-        };
-        let solver = Solver::new(&traces, p, &NoProgress);
-        let ck = alternate(&solver);
-        let h = ck.history.last().unwrap().clone();
-        let coated = ck
-            .points
+    let solver = Solver::new(&traces, params(), &NoProgress);
+    let ck = alternate(&solver);
+    let h = ck.history.last().unwrap();
+    let (kept, coated) = (
+        h.specular_kept,
+        ck.points
             .iter()
             .filter(|p| p.seen && p.rho_s.iter().sum::<f32>() > 0.0)
-            .count();
-        eprintln!(
-            "own {own}: kept {:?}, gain {:?}, {coated} coated points",
-            h.specular_kept, h.specular_gain_own_lighting
-        );
-        (h.specular_kept, coated)
-    };
-    let (kept, coated) = decide(Params::default().specular_min_gain_own_lighting);
+            .count(),
+    );
+    eprintln!(
+        "kept {kept:?}, gain {:?}, {coated} coated points",
+        h.specular_gain_own_lighting
+    );
     assert_eq!(kept, Some(true));
     assert!(coated > 100, "{coated} points with a coat");
 }

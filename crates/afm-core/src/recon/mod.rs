@@ -1023,10 +1023,8 @@ impl<'a> Solver<'a> {
     /// objective by the fraction asked. Records the decision, the gain and the fit in
     /// `stats` (its objective becomes the chosen model's).
     fn select_model(&self, ck: &mut Checkpoint, stats: &mut IterationStats) {
+        // The fit refits every albedo without the specular term (`rho_s = 0`).
         let mut diffuse = ck.clone();
-        for p in &mut diffuse.points {
-            p.rho_s = [0.0; 3];
-        }
         let Some(lit) = self.fit_diffuse_only_lighting(&mut diffuse) else {
             stats.specular_kept = Some(true);
             return;
@@ -1910,6 +1908,7 @@ impl<'a> Solver<'a> {
             stats.points_kept = self.keep_better_points_given(ck, &before, Some(&residuals));
         }
         if self.params.specular_min_gain_global > 0.0 && given.is_none() {
+            stats.specular_kept = Some(specular);
             self.progress.message(&format!(
                 "  albedo: object-wide selection {} the specular term",
                 if specular { "kept" } else { "dropped" }
@@ -1930,9 +1929,6 @@ impl<'a> Solver<'a> {
                 lf.rows, lf.rms_before, lf.rms_after
             ));
             self.set_lighting(ck, env);
-        }
-        if self.params.specular_min_gain_global > 0.0 && given.is_none() {
-            stats.specular_kept = Some(specular);
         }
         stats.seconds_lighting = t.elapsed().as_secs_f64();
         stats.lighting_levels = levels;
