@@ -113,12 +113,22 @@ fn reconstruction_lowers_the_objective_and_resumes_to_the_same_result() {
     while resumed.iteration < solver.params.iterations && !resumed.converged {
         edges = solver.iterate(&mut resumed).unwrap();
     }
+    // A run killed after its last iteration (while densifying or writing) resumes with
+    // no iteration left to run: its edges come from the checkpoint.
+    let finished: afm_core::recon::Checkpoint =
+        serde_json::from_str(&serde_json::to_string(&resumed).unwrap()).unwrap();
     let resumed = solver.finish(resumed, edges);
     assert_eq!(
         uninterrupted.checkpoint.points, resumed.checkpoint.points,
         "resume must not change the result"
     );
     assert_eq!(uninterrupted.lighting, resumed.lighting);
+    assert_eq!(finished.edges_map().as_ref(), Some(&uninterrupted.edges));
+    assert!(uninterrupted
+        .edges
+        .data
+        .iter()
+        .any(|e| e.max_element() > 0.0));
 
     let last = uninterrupted.checkpoint.history.last().unwrap().objective;
     assert!(

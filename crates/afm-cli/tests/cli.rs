@@ -1088,9 +1088,10 @@ fn reconstruct_densifies_a_subset_and_resumes_to_the_same_maps() {
             s(&out),
             "--points",
             "24x24",
-            "--params",
-            s(&params),
         ];
+        if !extra.contains(&"--params") {
+            args.extend_from_slice(&["--params", s(&params)]);
+        }
         if !extra.contains(&"--iterations") {
             args.extend_from_slice(&["--iterations", "1"]);
         }
@@ -1113,16 +1114,56 @@ fn reconstruct_densifies_a_subset_and_resumes_to_the_same_maps() {
     );
     let result = read_json(&out.join("result.json"));
     assert_eq!(result["params"]["solve_points"], 150);
-    let maps = result["maps"].as_object().unwrap().clone();
-    let read = |v: &Value| std::fs::read(out.join(v.as_str().unwrap())).unwrap();
-    let before: Vec<Vec<u8>> = maps.values().filter(|v| v.is_string()).map(read).collect();
-    assert!(!before.is_empty());
+    // Every file the result names: the maps, the lighting and the detected edges.
+    let mut files: Vec<String> = result["maps"]
+        .as_object()
+        .unwrap()
+        .values()
+        .filter_map(|v| v.as_str().map(String::from))
+        .collect();
+    for key in ["lighting", "lighting_cube", "edges"] {
+        files.push(
+            result[key]
+                .as_str()
+                .unwrap_or_else(|| panic!("{key}"))
+                .into(),
+        );
+    }
+    let read_all = || -> Vec<Vec<u8>> {
+        files
+            .iter()
+            .map(|f| std::fs::read(out.join(f)).unwrap())
+            .collect()
+    };
+    let before = read_all();
+    let edges = afm_core::io::read_rgb_f32(&out.join(&files[files.len() - 1])).unwrap();
+    assert!(
+        edges.data.iter().any(|t| t.iter().any(|c| *c > 0.0)),
+        "the edge map is empty"
+    );
     let second = run(&["--resume"]);
     assert!(second.contains("resuming after iteration 1"), "{second}");
-    let after: Vec<Vec<u8>> = maps.values().filter(|v| v.is_string()).map(read).collect();
-    assert!(before == after, "a resumed run wrote other maps");
-    // A resumed run may go on past the checkpoint's iteration limit; any other changed
-    // parameter is refused.
+    let after = read_all();
+    for (f, (b, a)) in files.iter().zip(before.iter().zip(&after)) {
+        assert!(b == a, "a resumed run wrote another {f}");
+    }
+    // The final pass's parameters may change on resume: that pass alone is redone.
+    let redone = dir.join("redone.json");
+    std::fs::write(
+        &redone,
+        r#"{"solve_points": 150, "lighting_points": 150, "lighting_rows": 1500, "densify_refine_ratio": 1.0}"#,
+    )
+    .unwrap();
+    let (succeeded, err) = invoke(&["--resume", "--params", s(&redone)]);
+    assert!(
+        succeeded && err.contains("resuming after iteration 1"),
+        "{err}"
+    );
+    let result = read_json(&out.join("result.json"));
+    assert_eq!(result["params"]["densify_refine_ratio"], 1.0);
+    run(&["--resume"]); // back to the first parameters, for what follows
+                        // A resumed run may go on past the checkpoint's iteration limit; any other changed
+                        // parameter is refused.
     let third = run(&["--resume", "--iterations", "2"]);
     assert!(third.contains("resuming after iteration 1"), "{third}");
     let iterations = read_json(&out.join("result.json"))["stats"]["iterations"]

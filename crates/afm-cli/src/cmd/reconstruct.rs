@@ -35,7 +35,8 @@ pub struct ReconstructArgs {
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Continue from the checkpoint in the output folder. Every parameter must match the
-    /// checkpoint's except `--iterations`, so a finished run can be continued for more.
+    /// checkpoint's except `--iterations`, so a finished run can be continued for more, and
+    /// the final pass's `densify_*` keys, so that pass alone can be redone.
     #[arg(long)]
     pub resume: bool,
     /// A JSON file of `Params` overrides (any subset of the keys in result.json "params").
@@ -191,12 +192,8 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
             );
         }
         // `--iterations` may differ: a resumed run can go on past the old limit (or stop
-        // at a lower one). Every other parameter must match.
-        let same_params = Params {
-            iterations: params.iterations,
-            ..ck.params.clone()
-        } == params;
-        if ck.input_signature != sig || !same_params {
+        // at a lower one); so may the final pass's parameters. Every other one must match.
+        if ck.input_signature != sig || !ck.resumable_with(&params) {
             bail!(
                 "{}: the checkpoint was made from another capture, point set or parameters; remove it or run without --resume",
                 cpath.display()
@@ -207,7 +204,7 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
             ck.iteration,
             if ck.converged { " (converged)" } else { "" }
         );
-        ck.params.iterations = params.iterations;
+        ck.params = params.clone();
         ck
     } else {
         let mut ck = solver.initialise()?;
@@ -216,7 +213,10 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
         ck
     };
     stages.start("iterations");
-    let mut edges = afm_core::cubemap::CubeMap::new(8);
+    // A run resumed after its last iteration writes that iteration's edges.
+    let mut edges = ck
+        .edges_map()
+        .unwrap_or_else(|| afm_core::cubemap::CubeMap::new(8));
     while ck.iteration < params.iterations && !ck.converged {
         edges = solver.iterate(&mut ck)?;
         save_checkpoint(&cpath, &ck)?;

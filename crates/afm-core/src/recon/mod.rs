@@ -321,6 +321,15 @@ pub struct Params {
     /// point) raised the relit error from 16.6% to 16.7% and halved their time.
     #[serde(default)]
     pub densify_observations: usize,
+    /// Observations per point that pass's NDF refinements use at most (0:
+    /// `refine_observations`, as in the alternation); the neighbours it pools with lend
+    /// the same number between them. Measured with the checkpoints of three captures
+    /// (`--resume` redoes this pass alone), 80 instead of 160: the 256x256-point
+    /// run densifies in 298 s instead of 391 s (its refinements 110 s instead of 202 s),
+    /// relit error 24.2% against 24.5%; the 128x128-point capture 23.5% against
+    /// 23.4%; Spot 9.02% against 9.01%.
+    #[serde(default)]
+    pub densify_refine_observations: usize,
 }
 
 /// What a checkpoint written before `refine_max_n` existed ran with (`edge_max_n`'s 32),
@@ -405,6 +414,7 @@ impl Default for Params {
             solve_points: 1024,
             densify_refine_ratio: default_densify_refine_ratio(),
             densify_observations: 80,
+            densify_refine_observations: 80,
         }
     }
 }
@@ -512,6 +522,38 @@ pub struct Checkpoint {
     pub history: Vec<IterationStats>,
     pub seconds: StageSeconds,
     pub converged: bool,
+    /// The last iteration's dominant edges (`edges_n` texels per face edge; empty before
+    /// the first iteration and in checkpoints written before the key), so that a run
+    /// resumed after its last iteration writes the same edge map.
+    #[serde(default)]
+    pub edges_n: usize,
+    #[serde(default)]
+    pub edges: Vec<[f32; 3]>,
+}
+
+impl Checkpoint {
+    /// The last iteration's dominant edges ([`Reconstruction::edges`]); `None` before the
+    /// first iteration or where the checkpoint predates the key.
+    pub fn edges_map(&self) -> Option<CubeMap> {
+        (self.edges_n > 0 && self.edges.len() == 6 * self.edges_n * self.edges_n).then(|| CubeMap {
+            n: self.edges_n,
+            data: self.edges.iter().map(|v| Vec3::from_array(*v)).collect(),
+        })
+    }
+
+    /// Whether resuming this checkpoint under `params` continues the same run: every
+    /// parameter must match except `iterations` (a finished run may be continued for
+    /// more) and the parameters only the final pass over every point reads
+    /// ([`Solver::densify`]: `densify_refine_ratio`, `densify_observations`,
+    /// `densify_refine_observations`), which may be changed to redo that pass alone.
+    pub fn resumable_with(&self, params: &Params) -> bool {
+        let mut p = params.clone();
+        p.iterations = self.params.iterations;
+        p.densify_refine_ratio = self.params.densify_refine_ratio;
+        p.densify_observations = self.params.densify_observations;
+        p.densify_refine_observations = self.params.densify_refine_observations;
+        p == self.params
+    }
 }
 
 /// Checkpoint format tag.
@@ -845,6 +887,8 @@ impl<'a> Solver<'a> {
                 ..Default::default()
             },
             converged: false,
+            edges_n: 0,
+            edges: Vec::new(),
         };
         if let (Some(d), Some(k)) = (&diffuse, diffuse_scale) {
             for (p, ps) in ck.points.iter_mut().enumerate() {
@@ -1522,7 +1566,7 @@ impl<'a> Solver<'a> {
     /// `specular_lighting` is what the lobes integrate (the enhanced `E_s` of §4.1 where
     /// [`Params::refine_sharpened`] is set); the diffuse term uses the current lighting.
     pub fn refine_stage(&self, ck: &mut Checkpoint, specular_lighting: Option<&CubeMap>) {
-        self.refine_stage_only(ck, specular_lighting, None)
+        self.refine_stage_only(ck, specular_lighting, None, self.params.refine_observations)
     }
 
     /// [`Solver::refine_stage`] for the points `only` marks (all where `None`).
@@ -1531,6 +1575,7 @@ impl<'a> Solver<'a> {
         ck: &mut Checkpoint,
         specular_lighting: Option<&CubeMap>,
         only: Option<&[bool]>,
+        observations_cap: usize,
     ) {
         let tr = self.traces;
         let env_map = Self::lighting_map(ck);
@@ -1538,7 +1583,7 @@ impl<'a> Solver<'a> {
         let light = refine::RefineLighting::new(specular_lighting.unwrap_or(&env_map));
         self.progress
             .stage("NDF refinement", ck.points.len() as u64);
-        let cap = self.params.refine_observations.max(8);
+        let cap = observations_cap.max(8);
         let observations = |p: usize, cap: usize| -> Vec<refine::RefineObservation> {
             let frames: Vec<usize> = (0..tr.n_frames())
                 .filter(|&f| tr.valid[tr.index(p, f)])
@@ -1989,6 +2034,8 @@ impl<'a> Solver<'a> {
             stats.seconds_lighting
         ));
         ck.history.push(stats);
+        ck.edges_n = edges.n;
+        ck.edges = edges.data.iter().map(|v| v.to_array()).collect();
         Ok(edges)
     }
 
@@ -2069,7 +2116,11 @@ impl<'a> Solver<'a> {
                 .params
                 .refine_sharpened
                 .then(|| self.enhanced_lighting(&ck, self.params.refine_max_n).0);
-            self.refine_stage_only(&mut ck, sharp.as_ref(), Some(&refine));
+            let cap = match self.params.densify_refine_observations {
+                0 => self.params.refine_observations,
+                c => c,
+            };
+            self.refine_stage_only(&mut ck, sharp.as_ref(), Some(&refine), cap);
             ndf_s = t.elapsed().as_secs_f64();
             let t = Instant::now();
             let (r_new, _) = self.albedo_stage_only(&mut ck, Some(&refine), cap, Some(specular));

@@ -48,6 +48,8 @@ pub fn truth_checkpoint(solver: &Solver, truth: &MaterialMaps, lighting: &CubeMa
         history: vec![IterationStats::default()],
         seconds: Default::default(),
         converged: false,
+        edges_n: 0,
+        edges: Vec::new(),
     }
 }
 
