@@ -123,6 +123,7 @@ fn reconstruction_lowers_the_objective_and_resumes_to_the_same_result() {
         "resume must not change the result"
     );
     assert_eq!(uninterrupted.lighting, resumed.lighting);
+    assert_eq!(finished.edges_map(), uninterrupted.checkpoint.edges_map());
     assert_eq!(finished.edges_map().as_ref(), Some(&uninterrupted.edges));
     assert!(uninterrupted
         .edges

@@ -148,8 +148,11 @@ fn demo(a: DemoArgs) -> anyhow::Result<()> {
         dispatch(cli.command)?;
     }
     eprintln!(
-        "demo finished in {:.1} s; outputs in {}",
+        "demo finished in {:.1} s{}; outputs in {}",
         t0.elapsed().as_secs_f64(),
+        cmd::peak_rss_summary()
+            .map(|m| format!(", {m}"))
+            .unwrap_or_default(),
         a.out.display()
     );
     Ok(())

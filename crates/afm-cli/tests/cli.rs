@@ -1057,8 +1057,10 @@ fn oracle_refuses_an_unknown_experiment_before_reading_anything() {
 }
 
 /// `afm reconstruct` on more points than `solve_points`: the alternation runs on a subset,
-/// every point gets a material, the summary names the densifying stage, and a `--resume`
-/// after the last checkpoint (a run killed while densifying) writes the same maps.
+/// every point gets a material, the summary names the densifying stage and the peak
+/// memory, a `--resume` after the last checkpoint (a run killed while densifying) writes
+/// the same files (maps, lighting, edges), and one with other `densify_*` keys redoes that
+/// pass alone.
 #[test]
 fn reconstruct_densifies_a_subset_and_resumes_to_the_same_maps() {
     let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("cli-densify");
@@ -1107,6 +1109,15 @@ fn reconstruct_densifies_a_subset_and_resumes_to_the_same_maps() {
         assert!(succeeded, "afm reconstruct {extra:?} failed:\n{stderr}");
         stderr
     };
+    // The points the final pass refined, from its summary line.
+    let refined = |stderr: &str| -> usize {
+        let line = stderr
+            .lines()
+            .find(|l| l.starts_with("densified "))
+            .unwrap_or_else(|| panic!("no densify line in\n{stderr}"));
+        let (head, _) = line.split_once(" refined").unwrap();
+        head.rsplit(' ').next().unwrap().parse().unwrap()
+    };
     let first = run(&[]);
     assert!(
         first.contains("of the 576 points (solve_points)") && first.contains("densifying"),
@@ -1114,6 +1125,22 @@ fn reconstruct_densifies_a_subset_and_resumes_to_the_same_maps() {
     );
     let result = read_json(&out.join("result.json"));
     assert_eq!(result["params"]["solve_points"], 150);
+    // The peak memory, in the summary and the statistics: at least the binary's own
+    // mapped code, at most the machine's memory.
+    if cfg!(target_os = "linux") {
+        assert!(first.contains("peak memory"), "{first}");
+        let peak = result["stats"]["peak_rss_bytes"].as_f64().unwrap();
+        let total_kb: f64 = std::fs::read_to_string("/proc/meminfo")
+            .unwrap()
+            .lines()
+            .find_map(|l| l.strip_prefix("MemTotal:"))
+            .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+            .unwrap();
+        assert!(
+            peak > 1e6 && peak < total_kb * 1024.0,
+            "peak {peak} bytes of {total_kb} kB"
+        );
+    }
     // Every file the result names: the maps, the lighting and the detected edges.
     let mut files: Vec<String> = result["maps"]
         .as_object()
@@ -1161,9 +1188,21 @@ fn reconstruct_densifies_a_subset_and_resumes_to_the_same_maps() {
     );
     let result = read_json(&out.join("result.json"));
     assert_eq!(result["params"]["densify_refine_ratio"], 1.0);
-    run(&["--resume"]); // back to the first parameters, for what follows
-                        // A resumed run may go on past the checkpoint's iteration limit; any other changed
-                        // parameter is refused.
+    // A lower ratio refines every point the default does and more (the same start).
+    assert!(
+        refined(&err) > refined(&first),
+        "ratio 1 refined {} points, 1.5 {}",
+        refined(&err),
+        refined(&first)
+    );
+    // Back to the first parameters: the redo left the checkpoint as it was.
+    run(&["--resume"]);
+    assert!(
+        read_all() == before,
+        "the redone pass changed the checkpoint"
+    );
+    // A resumed run may go on past the checkpoint's iteration limit; any other changed
+    // parameter is refused.
     let third = run(&["--resume", "--iterations", "2"]);
     assert!(third.contains("resuming after iteration 1"), "{third}");
     let iterations = read_json(&out.join("result.json"))["stats"]["iterations"]

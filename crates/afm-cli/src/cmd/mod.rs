@@ -98,6 +98,23 @@ impl Stages {
     }
 }
 
+/// The process's peak resident set size so far (bytes): `VmHWM` in `/proc/self/status`.
+/// `None` where the system has no such file (not Linux) or it cannot be read. It is
+/// process-wide, so in `afm demo`, which runs every step in one process, a step's figure
+/// includes the steps before it.
+pub fn peak_rss_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let mut words = line.split_whitespace().skip(1);
+    let value: u64 = words.next()?.parse().ok()?;
+    (words.next() == Some("kB")).then_some(value * 1024)
+}
+
+/// `"peak memory 1.83 GB (resident)"`, or `None` where it is unknown.
+pub fn peak_rss_summary() -> Option<String> {
+    peak_rss_bytes().map(|b| format!("peak memory {:.2} GB (resident)", b as f64 / 1e9))
+}
+
 /// Parses `R,G,B` (or one value for all three channels).
 pub fn parse_rgb(s: &str) -> Result<Vec3, String> {
     let parts: Vec<&str> = s.split(',').map(str::trim).collect();

@@ -36,7 +36,8 @@ pub struct ReconstructArgs {
     pub seed: u64,
     /// Continue from the checkpoint in the output folder. Every parameter must match the
     /// checkpoint's except `--iterations`, so a finished run can be continued for more, and
-    /// the final pass's `densify_*` keys, so that pass alone can be redone.
+    /// the final pass's `densify_*` keys, which apply to the pass that follows (on a
+    /// finished checkpoint, that pass alone is redone).
     #[arg(long)]
     pub resume: bool,
     /// A JSON file of `Params` overrides (any subset of the keys in result.json "params").
@@ -251,6 +252,8 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
         "points": traces.n_points(),
         "frames": traces.n_frames(),
         "observations": observations,
+        // Up to here: writing the maps below is not counted.
+        "peak_rss_bytes": super::peak_rss_bytes(),
     });
     write_result(&a.out, &file, &rec.maps)?;
     let valid = rec.maps.valid.iter().filter(|v| **v).count();
@@ -272,6 +275,9 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
         secs.preprocessing, secs.initialisation, secs.ndf, secs.albedo, secs.lighting
     );
     eprintln!("stages: {summary}");
+    if let Some(m) = super::peak_rss_summary() {
+        eprintln!("{m}");
+    }
     if let PointLayout::Uv { .. } = layout {
         if valid == 0 {
             eprintln!("warning: no point crossed a dominant edge of the lighting; all points are marked invalid");

@@ -325,9 +325,9 @@ pub struct Params {
     /// `refine_observations`, as in the alternation); the neighbours it pools with lend
     /// the same number between them. Measured with the checkpoints of three captures
     /// (`--resume` redoes this pass alone), 80 instead of 160: the 256x256-point
-    /// run densifies in 298 s instead of 391 s (its refinements 110 s instead of 202 s),
+    /// run densifies in 298 s instead of 391 s (its NDF part 110 s instead of 202 s),
     /// relit error 24.2% against 24.5%; the 128x128-point capture 23.5% against
-    /// 23.4%; Spot 9.02% against 9.01%.
+    /// 23.8%; Spot 9.02% against 9.01%.
     #[serde(default)]
     pub densify_refine_observations: usize,
 }
@@ -527,6 +527,7 @@ pub struct Checkpoint {
     /// resumed after its last iteration writes the same edge map.
     #[serde(default)]
     pub edges_n: usize,
+    /// `6 * edges_n^2` texels of that map, face-major as in [`CubeMap`].
     #[serde(default)]
     pub edges: Vec<[f32; 3]>,
 }
@@ -1569,7 +1570,9 @@ impl<'a> Solver<'a> {
         self.refine_stage_only(ck, specular_lighting, None, self.params.refine_observations)
     }
 
-    /// [`Solver::refine_stage`] for the points `only` marks (all where `None`).
+    /// [`Solver::refine_stage`] for the points `only` marks (all where `None`), each on at
+    /// most `observations_cap` of its own observations (at least 8; evenly thinned) and
+    /// `observations_cap / refine_pool_neighbours` of each neighbour's it pools with.
     fn refine_stage_only(
         &self,
         ck: &mut Checkpoint,
@@ -2116,11 +2119,11 @@ impl<'a> Solver<'a> {
                 .params
                 .refine_sharpened
                 .then(|| self.enhanced_lighting(&ck, self.params.refine_max_n).0);
-            let cap = match self.params.densify_refine_observations {
+            let refine_cap = match self.params.densify_refine_observations {
                 0 => self.params.refine_observations,
                 c => c,
             };
-            self.refine_stage_only(&mut ck, sharp.as_ref(), Some(&refine), cap);
+            self.refine_stage_only(&mut ck, sharp.as_ref(), Some(&refine), refine_cap);
             ndf_s = t.elapsed().as_secs_f64();
             let t = Instant::now();
             let (r_new, _) = self.albedo_stage_only(&mut ck, Some(&refine), cap, Some(specular));
@@ -2173,6 +2176,41 @@ impl<'a> Solver<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_checkpoint_resumes_under_other_iterations_and_final_pass_keys_only() {
+        let ck = Checkpoint {
+            format: CHECKPOINT_FORMAT.into(),
+            params: Params::default(),
+            input_signature: String::new(),
+            iteration: 2,
+            tau_r_fraction: 0.1,
+            lighting_n: 0,
+            lighting: Vec::new(),
+            points: Vec::new(),
+            history: Vec::new(),
+            seconds: StageSeconds::default(),
+            converged: false,
+            edges_n: 0,
+            edges: Vec::new(),
+        };
+        let with = |f: &dyn Fn(&mut Params)| {
+            let mut p = Params::default();
+            f(&mut p);
+            ck.resumable_with(&p)
+        };
+        assert!(with(&|_| {}));
+        assert!(with(&|p| p.iterations = 9));
+        assert!(with(&|p| p.densify_refine_ratio = 1.0));
+        assert!(with(&|p| p.densify_observations = 0));
+        assert!(with(&|p| p.densify_refine_observations = 0));
+        // What the alternation reads is refused, even where the final pass reads it too.
+        assert!(!with(&|p| p.seed = 7));
+        assert!(!with(&|p| p.refine_observations = 40));
+        assert!(!with(&|p| p.solve_points = 500));
+        assert!(!with(&|p| p.refine_pool_neighbours = 4));
+        assert_eq!(ck.edges_map(), None);
+    }
 
     #[test]
     fn percentile_picks_order_statistics() {
