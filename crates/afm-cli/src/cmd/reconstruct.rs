@@ -214,14 +214,14 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
         ck
     };
     stages.start("iterations");
-    // A run resumed after its last iteration writes that iteration's edges.
-    let mut edges = ck
-        .edges_map()
-        .unwrap_or_else(|| afm_core::cubemap::CubeMap::new(8));
     while ck.iteration < params.iterations && !ck.converged {
-        edges = solver.iterate(&mut ck)?;
+        solver.iterate(&mut ck)?;
         save_checkpoint(&cpath, &ck)?;
     }
+    // The last iteration's edges, from the checkpoint whether or not this run made it.
+    let edges = ck
+        .edges_map()
+        .unwrap_or_else(|| afm_core::cubemap::CubeMap::new(8));
     let rec = match &solve_traces {
         Some(_) => {
             stages.start("densifying");
