@@ -395,14 +395,42 @@ fn eval_of_the_truth_is_exact_and_of_an_altered_result_is_not() {
     let r = read_json(&report);
     let base = r["relight"][0]["error"].as_f64().unwrap();
     let rows = r["attribution"].as_array().unwrap();
-    // The two-cell patchwork holds all four materials.
-    assert_eq!(rows.len(), 4, "{r}");
+    // The two-cell patchwork holds all four materials; then the points next to another
+    // material, and all points.
+    assert_eq!(rows.len(), 6, "{r}");
     let mut best = base;
     let mut albedo_rows = Vec::new();
     for row in rows {
         let ndf = row["with_true_ndf"].as_f64().unwrap();
         assert!((ndf - base).abs() < 1e-9, "{row} against {base}");
+        // Only the diffuse albedos were altered: the true specular albedos change nothing.
+        let spec = row["with_true_specular_albedo"].as_f64().unwrap();
+        assert!((spec - base).abs() < 1e-9, "{row} against {base}");
+    }
+    let (borders, all) = (&rows[4], &rows[5]);
+    assert_eq!(borders["material"], "material borders");
+    assert_eq!(all["material"], "all materials");
+    let n_valid = rows[..4]
+        .iter()
+        .map(|row| row["points"].as_u64().unwrap())
+        .sum::<u64>();
+    assert_eq!(all["points"].as_u64().unwrap(), n_valid);
+    // Two cells of four materials on a 24x24 atlas: some points, not most, border another.
+    let n_border = borders["points"].as_u64().unwrap();
+    assert!(n_border > 0 && 2 * n_border < n_valid, "{borders}");
+    // At every point the true albedos, or the true diffuse albedos alone, undo the change
+    // (relighting does not read the result's lighting, whose texels were doubled); at the
+    // borders alone they mend part of it.
+    for key in ["with_true_albedos", "with_true_diffuse_albedo"] {
+        let e = all[key].as_f64().unwrap();
+        assert!(e < 1e-4, "{key} {e} against {base}");
+        let b = borders[key].as_f64().unwrap();
+        assert!(b > 1e-3 && b < base, "{key} {b} against {base}");
+    }
+    for row in &rows[..4] {
         let alb = row["with_true_albedos"].as_f64().unwrap();
+        let d = row["with_true_diffuse_albedo"].as_f64().unwrap();
+        assert!((alb - d).abs() < 1e-9, "{row}");
         albedo_rows.push(alb);
         best = best.min(alb);
     }

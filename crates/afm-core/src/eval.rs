@@ -138,6 +138,10 @@ pub enum Part {
     Ndf,
     /// Both albedos.
     Albedos,
+    /// The diffuse albedo alone.
+    DiffuseAlbedo,
+    /// The specular albedo alone.
+    SpecularAlbedo,
 }
 
 /// `result` with the truth's `part` at `points` (those valid in both), to attribute a
@@ -163,10 +167,15 @@ pub fn with_truth_at(
                 out.ndf_lambda_rad[t] = truth.ndf_lambda_rad[t];
                 out.roughness[t] = truth.roughness[t];
             }
-            Part::Albedos => {
+            Part::Albedos | Part::DiffuseAlbedo | Part::SpecularAlbedo => {
                 for c in 0..3 {
-                    out.diffuse_albedo[t][c] = truth.diffuse_albedo[t][c] * truth_to_result[c];
-                    out.specular_albedo[t][c] = truth.specular_albedo[t][c] * truth_to_result[c];
+                    if part != Part::SpecularAlbedo {
+                        out.diffuse_albedo[t][c] = truth.diffuse_albedo[t][c] * truth_to_result[c];
+                    }
+                    if part != Part::DiffuseAlbedo {
+                        out.specular_albedo[t][c] =
+                            truth.specular_albedo[t][c] * truth_to_result[c];
+                    }
                 }
             }
         }
@@ -329,6 +338,13 @@ mod tests {
         assert_eq!(alb.ndf[0], result.ndf[0]);
         let scaled = with_truth_at(&result, &truth, &[0], Part::Albedos, [2.0; 3]).unwrap();
         assert_eq!(scaled.specular_albedo[0], [4.0; 3]);
+        // One albedo alone: the other keeps the result's value.
+        let d = with_truth_at(&result, &truth, &[0], Part::DiffuseAlbedo, [2.0; 3]).unwrap();
+        assert_eq!(d.diffuse_albedo[0], [2.0, 1.0, 0.5]);
+        assert_eq!(d.specular_albedo[0], result.specular_albedo[0]);
+        let s = with_truth_at(&result, &truth, &[0], Part::SpecularAlbedo, [2.0; 3]).unwrap();
+        assert_eq!(s.specular_albedo[0], [4.0; 3]);
+        assert_eq!(s.diffuse_albedo[0], result.diffuse_albedo[0]);
         let other = MaterialMaps::new(PointLayout::Vertices { count: 2 });
         assert!(with_truth_at(&result, &other, &[0], Part::Ndf, [1.0; 3]).is_err());
     }

@@ -60,10 +60,12 @@ pub struct EvalArgs {
     /// was rendered with (`points` when it does not say).
     #[arg(long, default_value = "capture", value_parser = ["capture", "points", "samples"])]
     pub shading: String,
-    /// Also attribute the relit error: for every truth material (at most 8) and each of
-    /// the NDF and the albedos, the relit error left when the result takes the truth's
-    /// values of that part at that material's points (the truth's albedos brought into
-    /// the result's units). The largest drop names what to fix first.
+    /// Also attribute the relit error: for every truth material (at most 8), for the
+    /// points next to another material (on an atlas) and for all points together, and
+    /// each of the NDF, both albedos, the diffuse albedo alone and
+    /// the specular albedo alone, the relit error left when the result takes the truth's
+    /// values of that part at those points (the truth's albedos brought into the result's
+    /// units). The largest drop names what to fix first.
     #[arg(long)]
     pub attribute: bool,
     /// Trace backend: auto, cpu or gpu.
@@ -306,16 +308,18 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     if !attribution.is_empty() {
         println!("relit error with the truth's part at one truth material's points:");
         println!(
-            "{:<52} {:>7} {:>9} {:>9}",
-            "truth material", "points", "NDF", "albedos"
+            "{:<52} {:>7} {:>9} {:>9} {:>9} {:>9}",
+            "truth material", "points", "NDF", "albedos", "rho_d", "rho_s"
         );
         for r in &attribution {
             println!(
-                "{:<52} {:>7} {:>9} {:>9}",
+                "{:<52} {:>7} {:>9} {:>9} {:>9} {:>9}",
                 r.label,
                 r.points,
                 fmt_err(r.ndf),
-                fmt_err(r.albedos)
+                fmt_err(r.albedos),
+                fmt_err(r.rho_d),
+                fmt_err(r.rho_s)
             );
         }
     }
@@ -357,6 +361,8 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
                 "points": r.points,
                 "with_true_ndf": r.ndf,
                 "with_true_albedos": r.albedos,
+                "with_true_diffuse_albedo": r.rho_d,
+                "with_true_specular_albedo": r.rho_s,
             }))
             .collect::<Vec<_>>(),
         "notes": notes,
@@ -370,13 +376,16 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// One truth material's row of the attribution: the mean relit error over the
-/// environments with the truth's NDF, and with the truth's albedos, at its points.
+/// One truth material's row of the attribution (or the last row, all points): the mean
+/// relit error over the environments with the truth's NDF, with both its albedos, with
+/// its diffuse albedo alone and with its specular albedo alone, at its points.
 struct Attribution {
     label: String,
     points: usize,
     ndf: Option<f64>,
     albedos: Option<f64>,
+    rho_d: Option<f64>,
+    rho_s: Option<f64>,
 }
 
 /// The attribution table of `afm eval --attribute` (see [`EvalArgs::attribute`]).
@@ -403,21 +412,67 @@ fn attribute(
                 .map(|s| if s > 0.0 { (1.0 / s) as f32 } else { 1.0 })
         })
         .unwrap_or([1.0; 3]);
-    let groups = afm_core::recon::oracle::material_groups(truth, Some(result));
-    let bar = progress(groups.len() * 2 * views.len() * poses.len(), "attribute");
-    let mut out = Vec::new();
-    for members in &groups {
-        let t = members[0];
-        let [d, s] = [truth.diffuse_albedo[t], truth.specular_albedo[t]];
-        let mut label = format!("rho_d {:.2},{:.2},{:.2}", d[0], d[1], d[2]);
-        if s != [0.0; 3] {
-            label += &format!(
-                " rho_s {:.2},{:.2},{:.2} GGX {:.3}",
-                s[0], s[1], s[2], truth.roughness[t][0]
-            );
+    let mut groups: Vec<(String, Vec<usize>)> =
+        afm_core::recon::oracle::material_groups(truth, Some(result))
+            .into_iter()
+            .map(|members| {
+                let t = members[0];
+                let [d, s] = [truth.diffuse_albedo[t], truth.specular_albedo[t]];
+                let mut label = format!("rho_d {:.2},{:.2},{:.2}", d[0], d[1], d[2]);
+                if s != [0.0; 3] {
+                    label += &format!(
+                        " rho_s {:.2},{:.2},{:.2} GGX {:.3}",
+                        s[0], s[1], s[2], truth.roughness[t][0]
+                    );
+                }
+                (label, members)
+            })
+            .collect();
+    if groups.len() > 1 {
+        let all: Vec<usize> = groups.iter().flat_map(|g| g.1.iter().copied()).collect();
+        // On an atlas, the points next to another material (4-neighbourhood): where a
+        // pixel, and the capture's interpolation, mix two materials.
+        if let afm_core::points::PointLayout::Uv { width, height } = truth.layout {
+            let (w, h) = (width as usize, height as usize);
+            let mut group_of = vec![usize::MAX; truth.len()];
+            for (g, (_, members)) in groups.iter().enumerate() {
+                for &t in members {
+                    group_of[t] = g;
+                }
+            }
+            let border: Vec<usize> = all
+                .iter()
+                .copied()
+                .filter(|&t| {
+                    let (i, j) = (t % w, t / w);
+                    let mut next = Vec::with_capacity(4);
+                    if i > 0 {
+                        next.push(t - 1);
+                    }
+                    if i + 1 < w {
+                        next.push(t + 1);
+                    }
+                    if j > 0 {
+                        next.push(t - w);
+                    }
+                    if j + 1 < h {
+                        next.push(t + w);
+                    }
+                    next.iter()
+                        .any(|&u| group_of[u] != usize::MAX && group_of[u] != group_of[t])
+                })
+                .collect();
+            if !border.is_empty() {
+                groups.push(("material borders".into(), border));
+            }
         }
+        groups.push(("all materials".into(), all));
+    }
+    let bar = progress(groups.len() * 4 * views.len() * poses.len(), "attribute");
+    let mut out = Vec::new();
+    for (label, members) in groups {
         let score = |part: Part| -> anyhow::Result<Option<f64>> {
-            let maps = with_truth_at(result, truth, members, part, truth_to_result)?;
+            let maps = with_truth_at(result, truth, &members, part, truth_to_result)?;
             let model = afm_core::relight::Relightable::from_maps(mesh.clone(), &maps)?;
             let mut errors = Vec::new();
             for (lighting, t_imgs) in views {
@@ -432,13 +487,13 @@ fn attribute(
             }
             Ok((!errors.is_empty()).then(|| errors.iter().sum::<f64>() / errors.len() as f64))
         };
-        let ndf = score(Part::Ndf)?;
-        let albedos = score(Part::Albedos)?;
         out.push(Attribution {
-            label,
             points: members.len(),
-            ndf,
-            albedos,
+            ndf: score(Part::Ndf)?,
+            albedos: score(Part::Albedos)?,
+            rho_d: score(Part::DiffuseAlbedo)?,
+            rho_s: score(Part::SpecularAlbedo)?,
+            label,
         });
     }
     bar.finish_and_clear();

@@ -142,8 +142,12 @@ pub fn material_groups(truth: &MaterialMaps, result: Option<&MaterialMaps>) -> V
 }
 
 /// Every texel's truth and result values as CSV (one row per texel: validity, the
-/// luminances of both albedos and the NDFs' 95%-energy angles in radians), to find where
-/// a result's errors are. The two maps must have the same layout.
+/// luminances of both albedos, the NDFs' 50%- and 95%-energy angles in radians and their
+/// peaks `D(0)` per steradian, both specular albedos per channel, then the result's NDF
+/// support in radians and its 32 samples; lists separated by `;`), to find where a
+/// result's errors are. Under a small light
+/// a highlight's peak radiance follows `rho_s D(0)`, which the 95% angle does not show.
+/// The two maps must have the same layout.
 pub fn texel_table_csv(truth: &MaterialMaps, result: &MaterialMaps) -> Result<String, String> {
     if truth.layout != result.layout {
         return Err(format!(
@@ -152,17 +156,26 @@ pub fn texel_table_csv(truth: &MaterialMaps, result: &MaterialMaps) -> Result<St
         ));
     }
     let lum = |c: [f32; 3]| 0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2];
-    let angle = |m: &MaterialMaps, t: usize| {
+    let of_ndf = |m: &MaterialMaps, t: usize, f: &dyn Fn(&crate::ndf::TabulatedNdf) -> f32| {
         crate::relight::point_ndf(m, t)
-            .map(|n| n.energy_angle_rad(0.95))
+            .map(|n| f(&n))
             .unwrap_or(f32::NAN)
     };
+    let angle = |m: &MaterialMaps, t: usize| of_ndf(m, t, &|n| n.energy_angle_rad(0.95));
+    let half = |m: &MaterialMaps, t: usize| of_ndf(m, t, &|n| n.energy_angle_rad(0.5));
+    let peak = |m: &MaterialMaps, t: usize| of_ndf(m, t, &|n| n.eval(0.0));
+    let join = |v: &[f32]| {
+        v.iter()
+            .map(|x| x.to_string())
+            .collect::<Vec<_>>()
+            .join(";")
+    };
     let mut out = String::from(
-        "texel,truth_valid,result_valid,truth_rho_d,result_rho_d,truth_rho_s,result_rho_s,truth_ndf95_rad,result_ndf95_rad\n",
+        "texel,truth_valid,result_valid,truth_rho_d,result_rho_d,truth_rho_s,result_rho_s,truth_ndf95_rad,result_ndf95_rad,truth_ndf50_rad,result_ndf50_rad,truth_ndf_peak_per_sr,result_ndf_peak_per_sr,truth_rho_s_rgb,result_rho_s_rgb,result_ndf_lambda_rad,result_ndf_samples\n",
     );
     for t in 0..truth.len() {
         out.push_str(&format!(
-            "{t},{},{},{},{},{},{},{},{}\n",
+            "{t},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
             truth.valid[t] as u8,
             result.valid[t] as u8,
             lum(truth.diffuse_albedo[t]),
@@ -171,6 +184,14 @@ pub fn texel_table_csv(truth: &MaterialMaps, result: &MaterialMaps) -> Result<St
             lum(result.specular_albedo[t]),
             angle(truth, t),
             angle(result, t),
+            half(truth, t),
+            half(result, t),
+            peak(truth, t),
+            peak(result, t),
+            join(&truth.specular_albedo[t]),
+            join(&result.specular_albedo[t]),
+            result.ndf_lambda_rad[t],
+            join(&result.ndf[t]),
         ));
     }
     Ok(out)
@@ -619,6 +640,60 @@ mod tests {
             m.data[j * 32 + i] = Vec3::splat(500.0);
         }
         m
+    }
+
+    #[test]
+    fn the_texel_table_has_one_field_per_column_and_the_lobes_own_figures() {
+        use crate::points::PointLayout;
+        let mut truth = MaterialMaps::new(PointLayout::Uv {
+            width: 2,
+            height: 1,
+        });
+        let alpha = 0.1f32;
+        let ggx = crate::ndf::TabulatedNdf::ggx(alpha);
+        for t in 0..2 {
+            truth.valid[t] = true;
+            truth.diffuse_albedo[t] = [0.5, 0.25, 0.125];
+            truth.specular_albedo[t] = [3.0, 2.0, 1.0];
+            truth.ndf[t] = ggx.samples;
+            truth.ndf_lambda_rad[t] = ggx.lambda_rad;
+            truth.roughness[t] = [alpha; 2];
+        }
+        let mut result = truth.clone();
+        result.valid[1] = false;
+        result.ndf[0] = crate::ndf::TabulatedNdf::ggx(2.0 * alpha).samples;
+        result.ndf_lambda_rad[0] = crate::ndf::TabulatedNdf::ggx(2.0 * alpha).lambda_rad;
+        let csv = texel_table_csv(&truth, &result).unwrap();
+        let lines: Vec<&str> = csv.lines().collect();
+        assert_eq!(lines.len(), 3);
+        let header: Vec<&str> = lines[0].split(',').collect();
+        let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+        let row: Vec<&str> = lines[1].split(',').collect();
+        assert_eq!(row.len(), header.len());
+        let num = |name: &str| row[col(name)].parse::<f32>().unwrap();
+        // GGX peaks at 1 / (pi alpha^2); the table is cut at its support and renormalised.
+        let peak = 1.0 / (std::f32::consts::PI * alpha * alpha);
+        let got = num("truth_ndf_peak_per_sr");
+        assert!((got / peak - 1.0).abs() < 0.1, "{got} against {peak}");
+        // Twice the roughness: a quarter of the peak, wider energy angles.
+        let wide = num("result_ndf_peak_per_sr");
+        assert!((wide / got - 0.25).abs() < 0.03, "{wide} against {got}");
+        assert!(num("truth_ndf50_rad") < num("truth_ndf95_rad"));
+        assert!(num("result_ndf50_rad") > 1.5 * num("truth_ndf50_rad"));
+        assert_eq!(row[col("result_rho_s_rgb")], "3;2;1");
+        let samples: Vec<f32> = row[col("result_ndf_samples")]
+            .split(';')
+            .map(|v| v.parse().unwrap())
+            .collect();
+        assert_eq!(samples, result.ndf[0].to_vec());
+        // The texel the result does not hold says so.
+        let row1: Vec<&str> = lines[2].split(',').collect();
+        assert_eq!((row1[1], row1[2]), ("1", "0"));
+        assert!(texel_table_csv(
+            &truth,
+            &MaterialMaps::new(PointLayout::Vertices { count: 2 })
+        )
+        .is_err());
     }
 
     #[test]
