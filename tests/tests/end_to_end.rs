@@ -681,3 +681,59 @@ fn a_textured_sphere_keeps_its_real_coat() {
     assert_eq!(kept, Some(true));
     assert!(coated > 100, "{coated} points with a coat");
 }
+
+#[test]
+fn the_lobe_consensus_mends_lone_spikes_and_keeps_a_lobe_its_trace_prefers() {
+    // A homogeneous glossy sphere at its truth under the true lighting. Spoil one point in
+    // five with a lobe four times sharper: each such point's medoid neighbourhood lobe is
+    // the true one, which fits its trace better, so it must take it back. Then spoil the
+    // other four in five instead: a true point's medoid is now a spoiled lobe, which fits
+    // its trace worse, so it must keep its own.
+    let (_mesh, points, traces, truth, _camera) = glossy_capture();
+    let maps = afm_core::synth::truth_maps(&points, &truth);
+    let env = Procedural::Studio.to_cubemap(32);
+    let solver = Solver::new(&traces, params(), &NoProgress);
+    let truth_ck = afm_core::recon::oracle::truth_checkpoint(&solver, &maps, &env);
+    let true_ndf = truth_ck.points[0].ndf;
+    let spike = afm_core::ndf::TabulatedNdf::beckmann(0.15 / 4.0);
+    let lobed = |p: &afm_core::recon::PointState| p.seen && p.rho_s.iter().any(|v| *v > 0.0);
+    assert!(truth_ck.points.iter().all(|p| p.ndf == true_ndf));
+    for lone in [true, false] {
+        let mut ck = truth_ck.clone();
+        let mut spoiled = vec![false; ck.points.len()];
+        for (p, ps) in ck.points.iter_mut().enumerate() {
+            if lobed(ps) && ((p % 5 == 0) == lone) {
+                ps.ndf = spike.samples;
+                ps.lambda_rad = spike.lambda_rad;
+                spoiled[p] = true;
+            }
+        }
+        let n_spoiled = spoiled.iter().filter(|s| **s).count();
+        assert!(n_spoiled > 30, "{n_spoiled}");
+        let changed = solver.lobe_consensus(&mut ck, 0, None);
+        let (mut mended, mut kept_true) = (0, 0);
+        for (p, ps) in ck.points.iter().enumerate() {
+            if !lobed(ps) {
+                continue;
+            }
+            if spoiled[p] && ps.ndf == true_ndf {
+                mended += 1;
+            }
+            if !spoiled[p] && ps.ndf == true_ndf {
+                kept_true += 1;
+            }
+        }
+        let n_true = ck.points.iter().filter(|p| lobed(p)).count() - n_spoiled;
+        if lone {
+            // Points at the rim can lack two lobed neighbours; nearly all are mended.
+            assert!(
+                10 * mended >= 9 * n_spoiled,
+                "{mended} of {n_spoiled} mended"
+            );
+            assert_eq!(kept_true, n_true, "a true lobe was replaced");
+            assert_eq!(changed, mended);
+        } else {
+            assert_eq!(kept_true, n_true, "{kept_true} of {n_true} true lobes kept");
+        }
+    }
+}

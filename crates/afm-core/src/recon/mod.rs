@@ -158,6 +158,16 @@ pub struct Params {
     /// The refinement's lobes integrate the enhanced lighting `E_s` of §4.1 (the lighting
     /// with its edges restored by the shock filter) rather than the current estimate.
     pub refine_sharpened: bool,
+    /// The blur before the shock filter of the refinement's `E_s` (steradians; not in the
+    /// paper). `None`: §4.1's `blur_sr`.
+    #[serde(default)]
+    pub refine_blur_sr: Option<f32>,
+    /// The lobe consensus of the final maps ([`Solver::lobe_consensus`]; not in the
+    /// paper): a point whose lobe differs from the medoid lobe of itself and its
+    /// neighbours takes the medoid's NDF where that fits its trace within this relative
+    /// excess of its own squared residual. 0: off (as in older parameter files).
+    #[serde(default)]
+    pub lobe_consensus: f32,
     /// Eq. 17's `rho'` leaves this fraction of the initial lighting's texels at zero (0:
     /// the paper's minimum; see [`init::diffuse_correction`]). Our initial lighting has
     /// over 10% of its texels at exactly zero, so the minimum removes nothing and broad
@@ -389,6 +399,8 @@ impl Default for Params {
             ndf_pairs: 96,
             refine: true,
             refine_sharpened: true,
+            refine_blur_sr: None,
+            lobe_consensus: 0.3,
             diffuse_correction_quantile: 0.3,
             refine_observations: 160,
             refine_pooling: 1.0,
@@ -545,17 +557,23 @@ impl Checkpoint {
     /// Whether resuming this checkpoint under `params` continues the same run: every
     /// parameter must match except `iterations` (a finished run may be continued for
     /// more) and the parameters only the final pass over every point reads
-    /// ([`Solver::densify`]: `densify_refine_ratio`, `densify_observations`,
-    /// `densify_refine_observations`), which may be changed to redo that pass alone.
+    /// ([`Solver::densify`], [`Solver::finish`]: `densify_refine_ratio`,
+    /// `densify_observations`, `densify_refine_observations`, `lobe_consensus`), which may
+    /// be changed to redo that pass alone.
     pub fn resumable_with(&self, params: &Params) -> bool {
         let mut p = params.clone();
         p.iterations = self.params.iterations;
         p.densify_refine_ratio = self.params.densify_refine_ratio;
         p.densify_observations = self.params.densify_observations;
         p.densify_refine_observations = self.params.densify_refine_observations;
+        p.lobe_consensus = self.params.lobe_consensus;
         p == self.params
     }
 }
+
+/// The least lobe distance ([`refine::lobe_distance`]) from its neighbourhood's medoid at
+/// which a point's lobe is tried against the medoid's ([`Solver::lobe_consensus`]).
+pub const CONSENSUS_MIN_DISTANCE: f32 = 0.15;
 
 /// Checkpoint format tag.
 pub const CHECKPOINT_FORMAT: &str = "afm-checkpoint/2";
@@ -1383,12 +1401,22 @@ impl<'a> Solver<'a> {
     /// §4.1's enhanced lighting `E_s`: the current lighting's luminance (at most
     /// `max_n` texels per edge) blurred and shock-filtered; and the filter's steps.
     fn enhanced_lighting(&self, ck: &Checkpoint, max_n: usize) -> (CubeMap, usize) {
+        self.enhanced_lighting_blurred(ck, max_n, self.params.blur_sr)
+    }
+
+    /// [`Solver::enhanced_lighting`] with its own blur before the shock filter.
+    fn enhanced_lighting_blurred(
+        &self,
+        ck: &Checkpoint,
+        max_n: usize,
+        blur_sr: f32,
+    ) -> (CubeMap, usize) {
         let env = Self::lighting_map(ck);
         let ng = env.n.min(max_n);
         let lum = edges::luminance_map(&env.resampled(ng));
         edges::enhance(
             &lum,
-            self.params.blur_sr,
+            blur_sr,
             self.params.shock_tol,
             self.params.shock_max_steps,
         )
@@ -1402,10 +1430,11 @@ impl<'a> Solver<'a> {
             return None;
         }
         let n = Self::lighting_map(ck).n.min(self.params.refine_max_n);
-        Some(if n == enhanced.n {
+        let blur = self.params.refine_blur_sr.unwrap_or(self.params.blur_sr);
+        Some(if n == enhanced.n && blur == self.params.blur_sr {
             enhanced.clone()
         } else {
-            self.enhanced_lighting(ck, n).0
+            self.enhanced_lighting_blurred(ck, n, blur).0
         })
     }
 
@@ -2138,6 +2167,9 @@ impl<'a> Solver<'a> {
             }
             albedo_s += t.elapsed().as_secs_f64();
         }
+        let t = Instant::now();
+        self.lobe_consensus(&mut ck, cap, Some(specular));
+        albedo_s += t.elapsed().as_secs_f64();
         ck.seconds.ndf += ndf_s;
         ck.seconds.albedo += albedo_s;
         self.progress.message(&format!(
@@ -2146,6 +2178,93 @@ impl<'a> Solver<'a> {
             tr.n_points()
         ));
         self.reconstruction(ck, edges)
+    }
+
+    /// The lobe consensus (not in the paper). Each point with a lobe and its neighbours
+    /// with lobes ([`refine::neighbours`], at least three in all) elect their medoid: the
+    /// lobe profile (`rho_s D`, [`refine::lobe_profile`]) with the least summed distance
+    /// to the others. Where a point's own profile lies farther than
+    /// [`CONSENSUS_MIN_DISTANCE`] from the medoid's, it takes the medoid's NDF and refits
+    /// its albedos (§4.2, on at most `cap` frames); it keeps that where the squared
+    /// residual is at most `1 + lobe_consensus` times its own. A real material is
+    /// piecewise constant, while a lone point's fit can take a spike or a staircase that
+    /// its trace barely prefers and a sun shows as a glint. Returns how many points
+    /// changed.
+    pub fn lobe_consensus(&self, ck: &mut Checkpoint, cap: usize, specular: Option<bool>) -> usize {
+        let tol = self.params.lobe_consensus as f64;
+        if tol <= 0.0 || specular == Some(false) {
+            return 0;
+        }
+        let has_lobe = |ps: &PointState| ps.seen && ps.rho_s.iter().any(|v| *v > 0.0);
+        let profiles: Vec<Option<[f32; 24]>> = ck
+            .points
+            .iter()
+            .map(|ps| {
+                has_lobe(ps)
+                    .then(|| refine::lobe_profile(&ps.ndf(), luminance(Vec3::from_array(ps.rho_s))))
+            })
+            .collect();
+        let nbrs = self.neighbours();
+        let k = self.params.refine_pool_neighbours.max(1);
+        let medoid: Vec<Option<usize>> = (0..ck.points.len())
+            .into_par_iter()
+            .map(|p| {
+                let own = profiles[p].as_ref()?;
+                let mut set = vec![p];
+                set.extend(
+                    nbrs.get(p)
+                        .into_iter()
+                        .flatten()
+                        .take(k)
+                        .map(|&q| q as usize)
+                        .filter(|&q| profiles[q].is_some()),
+                );
+                if set.len() < 3 {
+                    return None;
+                }
+                let prof = |i: usize| profiles[i].as_ref().expect("filtered");
+                let (m, _) = set
+                    .iter()
+                    .map(|&a| {
+                        let d: f32 = set
+                            .iter()
+                            .map(|&b| refine::lobe_distance(prof(a), prof(b)))
+                            .sum();
+                        (a, d)
+                    })
+                    .min_by(|x, y| x.1.total_cmp(&y.1).then(x.0.cmp(&y.0)))?;
+                (m != p && refine::lobe_distance(own, prof(m)) > CONSENSUS_MIN_DISTANCE)
+                    .then_some(m)
+            })
+            .collect();
+        let candidate: Vec<bool> = medoid.iter().map(Option::is_some).collect();
+        if !candidate.iter().any(|c| *c) {
+            return 0;
+        }
+        let (r_own, _) = self.albedo_stage_only(ck, Some(&candidate), cap, specular);
+        let before = ck.points.clone();
+        for (p, m) in medoid.iter().enumerate() {
+            if let Some(m) = *m {
+                ck.points[p].ndf = before[m].ndf;
+                ck.points[p].lambda_rad = before[m].lambda_rad;
+            }
+        }
+        let (r_new, _) = self.albedo_stage_only(ck, Some(&candidate), cap, specular);
+        let mut changed = 0;
+        for p in 0..ck.points.len() {
+            if !candidate[p] {
+                continue;
+            }
+            match (r_own[p], r_new[p]) {
+                (Some(a), Some(b)) if b.0 <= (1.0 + tol) * a.0 => changed += 1,
+                _ => ck.points[p] = before[p].clone(),
+            }
+        }
+        self.progress.message(&format!(
+            "lobe consensus: {changed} of {} points that differ from their neighbourhood's medoid lobe took it",
+            candidate.iter().filter(|c| **c).count()
+        ));
+        changed
     }
 
     /// The result of a checkpoint as it stands.
@@ -2167,6 +2286,7 @@ impl<'a> Solver<'a> {
         if ck.iteration > 0 {
             let specular = Self::specular_decision(&ck);
             self.albedo_stage_only(&mut ck, None, 0, specular);
+            self.lobe_consensus(&mut ck, 0, specular);
         }
         ck.seconds.albedo += t.elapsed().as_secs_f64();
         self.reconstruction(ck, edges)
@@ -2204,6 +2324,7 @@ mod tests {
         assert!(with(&|p| p.densify_refine_ratio = 1.0));
         assert!(with(&|p| p.densify_observations = 0));
         assert!(with(&|p| p.densify_refine_observations = 0));
+        assert!(with(&|p| p.lobe_consensus = 0.0));
         // What the alternation reads is refused, even where the final pass reads it too.
         assert!(!with(&|p| p.seed = 7));
         assert!(!with(&|p| p.refine_observations = 40));

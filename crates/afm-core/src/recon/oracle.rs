@@ -484,6 +484,15 @@ pub fn run(
         given_lighting = Some(solver.maps_of(&ck));
         push_material_errors(&mut rows, e, truth, &solver.maps_of(&ck));
         row(&mut rows, e, "objective", solver.objective(&ck));
+        if solver.params.lobe_consensus > 0.0 {
+            // The final maps' lobe consensus, as a reconstruction ends with it.
+            let changed = solver.lobe_consensus(&mut ck, 0, None);
+            let e = "NDF + refine + albedo + consensus | true lighting";
+            row(&mut rows, e, "points changed", changed as f64);
+            given_lighting = Some(solver.maps_of(&ck));
+            push_material_errors(&mut rows, e, truth, &solver.maps_of(&ck));
+            row(&mut rows, e, "objective", solver.objective(&ck));
+        }
     }
     if on("refine") {
         // 3b. The intensity-domain refinement alone, started from the true NDFs, under the

@@ -344,22 +344,30 @@ pub fn lobe_profile(ndf: &TabulatedNdf, rho_s_lum: f32) -> [f32; 24] {
     out
 }
 
-/// Similarity of two lobe profiles in `[0, 1]`: `exp(-(d / sigma)^2)` of their relative
-/// L2 difference `d = |a - b| / (|a| + |b|)` (0 where either has no lobe).
-pub fn lobe_similarity(a: &[f32; 24], b: &[f32; 24], sigma: f32) -> f32 {
+/// The relative L2 difference `|a - b| / (|a| + |b|)` of two lobe profiles, in `[0, 1]`
+/// (0 for two empty profiles).
+pub fn lobe_distance(a: &[f32; 24], b: &[f32; 24]) -> f32 {
     let na = a.iter().map(|x| x * x).sum::<f32>().sqrt();
     let nb = b.iter().map(|x| x * x).sum::<f32>().sqrt();
-    if na <= 0.0 || nb <= 0.0 || sigma <= 0.0 {
+    if na + nb <= 0.0 {
         return 0.0;
     }
-    let d = a
-        .iter()
+    a.iter()
         .zip(b)
         .map(|(x, y)| (x - y).powi(2))
         .sum::<f32>()
         .sqrt()
-        / (na + nb);
-    (-(d / sigma).powi(2)).exp()
+        / (na + nb)
+}
+
+/// Similarity of two lobe profiles in `[0, 1]`: `exp(-(d / sigma)^2)` of their relative
+/// L2 difference `d = |a - b| / (|a| + |b|)` (0 where either has no lobe).
+pub fn lobe_similarity(a: &[f32; 24], b: &[f32; 24], sigma: f32) -> f32 {
+    let empty = |p: &[f32; 24]| p.iter().all(|x| *x == 0.0);
+    if empty(a) || empty(b) || sigma <= 0.0 {
+        return 0.0;
+    }
+    (-(lobe_distance(a, b) / sigma).powi(2)).exp()
 }
 
 #[cfg(test)]
