@@ -523,6 +523,17 @@ fn the_residual_breakdown_finds_a_material_whose_data_is_ten_percent_brighter() 
     assert!((shares - 1.0).abs() < 1e-9, "{shares}");
 }
 
+/// The checkpoint of a capture's truth: its points' true materials and `env`.
+fn at_truth(
+    solver: &Solver,
+    points: &SurfacePoints,
+    truth: &[afm_core::brdf::Microfacet],
+    env: &CubeMap,
+) -> afm_core::recon::Checkpoint {
+    let maps = afm_core::synth::truth_maps(points, truth);
+    afm_core::recon::oracle::truth_checkpoint(solver, &maps, env)
+}
+
 #[test]
 fn an_initialisation_given_the_true_diffuse_part_keeps_its_albedos_up_to_one_scale() {
     // The oracle's `init-true-diffuse` start: the truth's diffuse albedos and its
@@ -530,10 +541,9 @@ fn an_initialisation_given_the_true_diffuse_part_keeps_its_albedos_up_to_one_sca
     // checkpoint unchanged but for the one scale per channel that carries them onto the
     // solved lighting's units.
     let (_mesh, points, traces, truth, _camera) = small_capture();
-    let maps = afm_core::synth::truth_maps(&points, &truth);
     let env = Procedural::Studio.to_cubemap(32);
     let solver = Solver::new(&traces, params(), &NoProgress);
-    let truth_ck = afm_core::recon::oracle::truth_checkpoint(&solver, &maps, &env);
+    let truth_ck = at_truth(&solver, &points, &truth, &env);
     let rho: Vec<Vec3> = truth_ck
         .points
         .iter()
@@ -690,10 +700,8 @@ fn the_lobe_consensus_mends_lone_spikes_and_keeps_a_lobe_its_trace_prefers() {
     // other four in five instead: a true point's medoid is now a spoiled lobe, which fits
     // its trace worse, so it must keep its own.
     let (_mesh, points, traces, truth, _camera) = glossy_capture();
-    let maps = afm_core::synth::truth_maps(&points, &truth);
-    let env = Procedural::Studio.to_cubemap(32);
     let solver = Solver::new(&traces, params(), &NoProgress);
-    let truth_ck = afm_core::recon::oracle::truth_checkpoint(&solver, &maps, &env);
+    let truth_ck = at_truth(&solver, &points, &truth, &Procedural::Studio.to_cubemap(32));
     let true_ndf = truth_ck.points[0].ndf;
     let spike = afm_core::ndf::TabulatedNdf::beckmann(0.15 / 4.0);
     let lobed = |p: &afm_core::recon::PointState| p.seen && p.rho_s.iter().any(|v| *v > 0.0);
