@@ -718,30 +718,26 @@ fn the_lobe_consensus_mends_lone_spikes_and_keeps_a_lobe_its_trace_prefers() {
         }
         let n_spoiled = spoiled.iter().filter(|s| **s).count();
         assert!(n_spoiled > 30, "{n_spoiled}");
-        let changed = solver.lobe_consensus(&mut ck, 0, None);
-        let (mut mended, mut kept_true) = (0, 0);
+        let before = ck.points.clone();
+        let changed = solver.lobe_consensus(&mut ck, 0, true);
+        let mut mended = 0;
         for (p, ps) in ck.points.iter().enumerate() {
-            if !lobed(ps) {
-                continue;
-            }
             if spoiled[p] && ps.ndf == true_ndf {
                 mended += 1;
             }
-            if !spoiled[p] && ps.ndf == true_ndf {
-                kept_true += 1;
+            // A true lobe is never traded: its point either was no candidate or, its
+            // medoid fitting worse, got its whole state back as it came.
+            if !spoiled[p] {
+                assert_eq!(*ps, before[p], "point {p}");
             }
         }
-        let n_true = ck.points.iter().filter(|p| lobed(p)).count() - n_spoiled;
         if lone {
             // Points at the rim can lack two lobed neighbours; nearly all are mended.
             assert!(
                 10 * mended >= 9 * n_spoiled,
                 "{mended} of {n_spoiled} mended"
             );
-            assert_eq!(kept_true, n_true, "a true lobe was replaced");
             assert_eq!(changed, mended);
-        } else {
-            assert_eq!(kept_true, n_true, "{kept_true} of {n_true} true lobes kept");
         }
     }
 }

@@ -61,8 +61,8 @@ pub struct EvalArgs {
     #[arg(long, default_value = "capture", value_parser = ["capture", "points", "samples"])]
     pub shading: String,
     /// Also attribute the relit error: for every truth material (at most 8), for the
-    /// points next to another material (on an atlas) and for all points together, and
-    /// each of the NDF, both albedos, the diffuse albedo alone and
+    /// points next to another material (on an atlas) and for the points of those
+    /// materials together, and each of the NDF, both albedos, the diffuse albedo alone and
     /// the specular albedo alone, the relit error left when the result takes the truth's
     /// values of that part at those points (the truth's albedos brought into the result's
     /// units). The largest drop names what to fix first.
@@ -306,10 +306,10 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     println!("{:<28} {:>12}", "lighting", fmt_err(lighting));
     println!("{:<28} {:>12}", "shading", shading.name());
     if !attribution.is_empty() {
-        println!("relit error with the truth's part at one truth material's points:");
+        println!("relit error with the truth's part at a group of points:");
         println!(
             "{:<52} {:>7} {:>9} {:>9} {:>9} {:>9}",
-            "truth material", "points", "NDF", "albedos", "rho_d", "rho_s"
+            "points (truth material or group)", "count", "NDF", "albedos", "rho_d", "rho_s"
         );
         for r in &attribution {
             println!(
@@ -376,7 +376,8 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// One truth material's row of the attribution (or the last row, all points): the mean
+/// One truth material's row of the attribution (or a group's: "material borders", "all
+/// materials", named in the report's `material` key): the mean
 /// relit error over the environments with the truth's NDF, with both its albedos, with
 /// its diffuse albedo alone and with its specular albedo alone, at its points.
 struct Attribution {

@@ -158,10 +158,6 @@ pub struct Params {
     /// The refinement's lobes integrate the enhanced lighting `E_s` of §4.1 (the lighting
     /// with its edges restored by the shock filter) rather than the current estimate.
     pub refine_sharpened: bool,
-    /// The blur before the shock filter of the refinement's `E_s` (steradians; not in the
-    /// paper). `None`: §4.1's `blur_sr`.
-    #[serde(default)]
-    pub refine_blur_sr: Option<f32>,
     /// The lobe consensus of the final maps ([`Solver::lobe_consensus`]; not in the
     /// paper): a point whose lobe differs from the medoid lobe of itself and its
     /// neighbours takes the medoid's NDF where that fits its trace within this relative
@@ -399,7 +395,6 @@ impl Default for Params {
             ndf_pairs: 96,
             refine: true,
             refine_sharpened: true,
-            refine_blur_sr: None,
             lobe_consensus: 0.3,
             diffuse_correction_quantile: 0.3,
             refine_observations: 160,
@@ -1401,22 +1396,12 @@ impl<'a> Solver<'a> {
     /// §4.1's enhanced lighting `E_s`: the current lighting's luminance (at most
     /// `max_n` texels per edge) blurred and shock-filtered; and the filter's steps.
     fn enhanced_lighting(&self, ck: &Checkpoint, max_n: usize) -> (CubeMap, usize) {
-        self.enhanced_lighting_blurred(ck, max_n, self.params.blur_sr)
-    }
-
-    /// [`Solver::enhanced_lighting`] with its own blur before the shock filter.
-    fn enhanced_lighting_blurred(
-        &self,
-        ck: &Checkpoint,
-        max_n: usize,
-        blur_sr: f32,
-    ) -> (CubeMap, usize) {
         let env = Self::lighting_map(ck);
         let ng = env.n.min(max_n);
         let lum = edges::luminance_map(&env.resampled(ng));
         edges::enhance(
             &lum,
-            blur_sr,
+            self.params.blur_sr,
             self.params.shock_tol,
             self.params.shock_max_steps,
         )
@@ -1430,11 +1415,10 @@ impl<'a> Solver<'a> {
             return None;
         }
         let n = Self::lighting_map(ck).n.min(self.params.refine_max_n);
-        let blur = self.params.refine_blur_sr.unwrap_or(self.params.blur_sr);
-        Some(if n == enhanced.n && blur == self.params.blur_sr {
+        Some(if n == enhanced.n {
             enhanced.clone()
         } else {
-            self.enhanced_lighting_blurred(ck, n, blur).0
+            self.enhanced_lighting(ck, n).0
         })
     }
 
@@ -2168,7 +2152,7 @@ impl<'a> Solver<'a> {
             albedo_s += t.elapsed().as_secs_f64();
         }
         let t = Instant::now();
-        self.lobe_consensus(&mut ck, cap, Some(specular));
+        self.lobe_consensus(&mut ck, cap, specular);
         albedo_s += t.elapsed().as_secs_f64();
         ck.seconds.ndf += ndf_s;
         ck.seconds.albedo += albedo_s;
@@ -2186,13 +2170,15 @@ impl<'a> Solver<'a> {
     /// to the others. Where a point's own profile lies farther than
     /// [`CONSENSUS_MIN_DISTANCE`] from the medoid's, it takes the medoid's NDF and refits
     /// its albedos (§4.2, on at most `cap` frames); it keeps that where the squared
-    /// residual is at most `1 + lobe_consensus` times its own. A real material is
-    /// piecewise constant, while a lone point's fit can take a spike or a staircase that
-    /// its trace barely prefers and a sun shows as a glint. Returns how many points
-    /// changed.
-    pub fn lobe_consensus(&self, ck: &mut Checkpoint, cap: usize, specular: Option<bool>) -> usize {
+    /// residual is at most `1 + lobe_consensus` times that of its own lobe with its
+    /// albedos refitted the same way, and otherwise gets its state back as it came. A
+    /// real material is piecewise constant, while a lone point's fit can take a spike or
+    /// a staircase that its trace barely prefers and a sun shows as a glint. `specular`
+    /// is the object-wide decision already made (nothing to do where the lobes were
+    /// dropped). Returns how many points changed.
+    pub fn lobe_consensus(&self, ck: &mut Checkpoint, cap: usize, specular: bool) -> usize {
         let tol = self.params.lobe_consensus as f64;
-        if tol <= 0.0 || specular == Some(false) {
+        if tol <= 0.0 || !specular {
             return 0;
         }
         let has_lobe = |ps: &PointState| ps.seen && ps.rho_s.iter().any(|v| *v > 0.0);
@@ -2241,15 +2227,15 @@ impl<'a> Solver<'a> {
         if !candidate.iter().any(|c| *c) {
             return 0;
         }
-        let (r_own, _) = self.albedo_stage_only(ck, Some(&candidate), cap, specular);
         let before = ck.points.clone();
+        let (r_own, _) = self.albedo_stage_only(ck, Some(&candidate), cap, Some(true));
         for (p, m) in medoid.iter().enumerate() {
             if let Some(m) = *m {
                 ck.points[p].ndf = before[m].ndf;
                 ck.points[p].lambda_rad = before[m].lambda_rad;
             }
         }
-        let (r_new, _) = self.albedo_stage_only(ck, Some(&candidate), cap, specular);
+        let (r_new, _) = self.albedo_stage_only(ck, Some(&candidate), cap, Some(true));
         let mut changed = 0;
         for p in 0..ck.points.len() {
             if !candidate[p] {
@@ -2285,8 +2271,8 @@ impl<'a> Solver<'a> {
         let t = Instant::now();
         if ck.iteration > 0 {
             let specular = Self::specular_decision(&ck);
-            self.albedo_stage_only(&mut ck, None, 0, specular);
-            self.lobe_consensus(&mut ck, 0, specular);
+            let (_, kept) = self.albedo_stage_only(&mut ck, None, 0, specular);
+            self.lobe_consensus(&mut ck, 0, kept);
         }
         ck.seconds.albedo += t.elapsed().as_secs_f64();
         self.reconstruction(ck, edges)

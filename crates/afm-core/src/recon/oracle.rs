@@ -485,8 +485,9 @@ pub fn run(
         push_material_errors(&mut rows, e, truth, &solver.maps_of(&ck));
         row(&mut rows, e, "objective", solver.objective(&ck));
         if solver.params.lobe_consensus > 0.0 {
-            // The final maps' lobe consensus, as a reconstruction ends with it.
-            let changed = solver.lobe_consensus(&mut ck, 0, None);
+            // The final maps' lobe consensus, as a reconstruction ends with it (the
+            // truth's lobes kept: the object-wide selection is not what is tested here).
+            let changed = solver.lobe_consensus(&mut ck, 0, true);
             let e = "NDF + refine + albedo + consensus | true lighting";
             row(&mut rows, e, "points changed", changed as f64);
             given_lighting = Some(solver.maps_of(&ck));

@@ -363,8 +363,8 @@ pub fn lobe_distance(a: &[f32; 24], b: &[f32; 24]) -> f32 {
 /// Similarity of two lobe profiles in `[0, 1]`: `exp(-(d / sigma)^2)` of their relative
 /// L2 difference `d = |a - b| / (|a| + |b|)` (0 where either has no lobe).
 pub fn lobe_similarity(a: &[f32; 24], b: &[f32; 24], sigma: f32) -> f32 {
-    let empty = |p: &[f32; 24]| p.iter().all(|x| *x == 0.0);
-    if empty(a) || empty(b) || sigma <= 0.0 {
+    let norm = |p: &[f32; 24]| p.iter().map(|x| x * x).sum::<f32>().sqrt();
+    if !(norm(a) > 0.0 && norm(b) > 0.0 && sigma > 0.0) {
         return 0.0;
     }
     (-(lobe_distance(a, b) / sigma).powi(2)).exp()
