@@ -693,6 +693,125 @@ fn a_textured_sphere_keeps_its_real_coat() {
 }
 
 #[test]
+fn analytic_lobes_mend_staircases_the_trace_does_not_prefer() {
+    // A homogeneous glossy sphere (Beckmann 0.15) at its truth under the true lighting,
+    // every lobe spoiled into a staircase (the truth held flat over runs of eight samples,
+    // as the monotone NNLS leaves where its trace barely decides). The analytic lobe
+    // fitted to each trace has the truth's shape, which fits better: most points must
+    // take it, and their median NDF error must be well under the staircase's (the forward
+    // model's own error at the truth keeps the fits from being exact).
+    let (_mesh, points, traces, truth, _camera) = glossy_capture();
+    let p = Params {
+        analytic_lobes: 0.1,
+        ..params()
+    };
+    let solver = Solver::new(&traces, p, &NoProgress);
+    let truth_ck = at_truth(&solver, &points, &truth, &Procedural::Studio.to_cubemap(32));
+    let true_ndf = truth_ck.points[0].ndf();
+    let mut stair = true_ndf;
+    for k in 0..stair.samples.len() {
+        stair.samples[k] = true_ndf.samples[k - k % 8];
+    }
+    stair.normalize().unwrap();
+    let lobed = |p: &afm_core::recon::PointState| p.seen && p.rho_s.iter().any(|v| *v > 0.0);
+    let mut ck = truth_ck.clone();
+    let mut spoiled = 0;
+    for ps in ck.points.iter_mut().filter(|p| lobed(p)) {
+        ps.ndf = stair.samples;
+        spoiled += 1;
+    }
+    assert!(spoiled > 100, "{spoiled}");
+    let before = ck.points.clone();
+    let (changed, _) = solver.analytic_lobes(&mut ck, 0, true);
+    let error = |ndf: &afm_core::ndf::TabulatedNdf| -> f64 {
+        let (mut num, mut den) = (0.0f64, 0.0f64);
+        for i in 0..400 {
+            let t = (i as f32 + 0.5) / 400.0 * true_ndf.lambda_rad;
+            let w = (t.sin() * t.cos()) as f64;
+            num += w * ((ndf.eval(t) - true_ndf.eval(t)) as f64).powi(2);
+            den += w * (true_ndf.eval(t) as f64).powi(2);
+        }
+        (num / den).sqrt()
+    };
+    let e_stair = error(&stair);
+    let mut errors = Vec::new();
+    for (ps, old) in ck.points.iter().zip(&before) {
+        if !lobed(old) {
+            assert_eq!(ps, old, "a point without a lobe changed");
+        } else if ps.ndf != old.ndf {
+            errors.push(error(&ps.ndf()));
+        }
+    }
+    errors.sort_by(f64::total_cmp);
+    let median = errors
+        .get(errors.len() / 2)
+        .copied()
+        .unwrap_or(f64::INFINITY);
+    assert_eq!(changed, errors.len());
+    assert!(
+        4 * changed >= 3 * spoiled && median < 0.6 * e_stair,
+        "{changed} of {spoiled} took an analytic lobe, their median NDF error {median:.3} \
+         against the staircase's {e_stair:.3}"
+    );
+}
+
+#[test]
+fn under_a_given_lighting_a_point_that_reflects_more_than_it_receives_takes_a_neighbours_lobe() {
+    // A homogeneous glossy sphere at its truth under the true lighting, which is given (so
+    // the albedos are absolute). Spoil one point in seven with a lobe eight times sharper
+    // and a specular albedo 500 times the truth's (normal-incidence reflectance far above
+    // 1): each must take a neighbour's (true) lobe back and, its albedos refitted under the
+    // true lighting, the true albedos; no other point may change.
+    let (_mesh, points, traces, truth, _camera) = glossy_capture();
+    let p = Params {
+        lighting_given: true,
+        ..params()
+    };
+    let solver = Solver::new(&traces, p, &NoProgress);
+    let truth_ck = at_truth(&solver, &points, &truth, &Procedural::Studio.to_cubemap(32));
+    let true_ndf = truth_ck.points[0].ndf;
+    let spike = afm_core::ndf::TabulatedNdf::beckmann(0.15 / 8.0);
+    let lobed = |p: &afm_core::recon::PointState| p.seen && p.rho_s.iter().any(|v| *v > 0.0);
+    let mut ck = truth_ck.clone();
+    let mut spoiled = vec![false; ck.points.len()];
+    for (p, ps) in ck.points.iter_mut().enumerate() {
+        if lobed(ps) && p % 7 == 0 {
+            ps.ndf = spike.samples;
+            ps.lambda_rad = spike.lambda_rad;
+            ps.rho_s = (Vec3::from_array(ps.rho_s) * 500.0).to_array();
+            spoiled[p] = true;
+        }
+    }
+    let n_spoiled = spoiled.iter().filter(|s| **s).count();
+    assert!(n_spoiled > 20, "{n_spoiled}");
+    assert_eq!(solver.conserve_energy(&mut ck, 0), n_spoiled);
+    // What §4.2 gives every point with its true lobe under the true lighting (the forward
+    // model's own error at the truth moves it a little off the truth's albedos).
+    let mut refit = truth_ck.clone();
+    solver.albedo_stage(&mut refit);
+    for (p, ps) in ck.points.iter().enumerate() {
+        if !spoiled[p] {
+            assert_eq!(*ps, truth_ck.points[p], "point {p} changed");
+            continue;
+        }
+        assert_eq!(ps.ndf, true_ndf, "point {p} kept its spike");
+        let (rs, ws) = (
+            Vec3::from_array(ps.rho_s),
+            Vec3::from_array(refit.points[p].rho_s),
+        );
+        assert!(
+            (rs - ws).abs().max_element() < 0.05 * ws.max_element(),
+            "point {p}: rho_s {rs} against {ws} refitted with its true lobe"
+        );
+    }
+    // Without the given lighting the albedos have no absolute scale: nothing is done.
+    let free = Solver::new(&traces, params(), &NoProgress);
+    let mut ck = truth_ck.clone();
+    ck.points[0].rho_s = [1e4; 3];
+    assert_eq!(free.conserve_energy(&mut ck, 0), 0);
+}
+
+#[test]
 fn the_lobe_consensus_mends_lone_spikes_and_keeps_a_lobe_its_trace_prefers() {
     // A homogeneous glossy sphere at its truth under the true lighting. Spoil one point in
     // five with a lobe four times sharper: each such point's medoid neighbourhood lobe is

@@ -1283,3 +1283,91 @@ fn a_closed_stdout_ends_the_command_quietly_not_in_a_panic() {
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert!(!out.status.success(), "{:?}", out.status);
 }
+
+#[test]
+fn reconstruct_holds_a_given_lighting_and_records_it() {
+    // A capture under the procedural studio, reconstructed with that studio given: the
+    // result's lighting must be the given one as it came (not normalised or white
+    // balanced), its parameters must say so, and a resume without the lighting is refused.
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("cli-given-lighting");
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let cap = dir.join("capture");
+    synth_patchwork(
+        &cap,
+        &[
+            "--points",
+            "16x16",
+            "--width",
+            "48",
+            "--height",
+            "48",
+            "--frames",
+            "36",
+            "--env-n",
+            "16",
+            "--env-scale",
+            "3",
+        ],
+    );
+    let out = dir.join("result");
+    let base = [
+        "reconstruct",
+        s(&cap),
+        "--out",
+        s(&out),
+        "--points",
+        "16x16",
+        "--iterations",
+        "1",
+    ];
+    let mut args = base.to_vec();
+    args.extend_from_slice(&["--lighting", "studio", "--lighting-n", "16"]);
+    let stderr = ok(&args);
+    let result = read_json(&out.join("result.json"));
+    assert_eq!(result["params"]["lighting_given"], true, "{stderr}");
+    let analytic = result["params"]["analytic_lobes"].as_f64().unwrap();
+    assert!((analytic - 0.3).abs() < 1e-6, "analytic_lobes {analytic}");
+    let history = &result["stats"]["iterations"];
+    assert!(
+        history
+            .as_array()
+            .unwrap()
+            .iter()
+            .skip(1)
+            .all(|h| h["lighting_levels"]
+                .as_array()
+                .is_some_and(|l| l.is_empty())),
+        "a lighting solve ran: {history}"
+    );
+    // The written lighting is the procedural studio at scale 1 (the capture's 3 is for
+    // the albedos to absorb), as the result stores it (at `lighting_max_n`) and up to
+    // the EXR's half floats.
+    let written = afm_core::io::read_envmap_equirect(&out.join("lighting.exr")).unwrap();
+    let studio = afm_core::envmap::Procedural::Studio
+        .to_cubemap(16)
+        .resampled(afm_core::recon::Params::default().lighting_max_n);
+    let (w, h, want) = studio.to_equirect(512);
+    assert_eq!((written.width as usize, written.height as usize), (w, h));
+    let (num, den) = written
+        .data
+        .iter()
+        .zip(&want)
+        .fold((0.0f64, 0.0f64), |(n, d), (a, b)| {
+            let a = glam::Vec3::from_array(*a);
+            (
+                n + ((a - *b).length_squared() as f64),
+                d + b.length_squared() as f64,
+            )
+        });
+    assert!(
+        (num / den).sqrt() < 1e-3,
+        "written lighting differs: {}",
+        (num / den).sqrt()
+    );
+    // Resuming without the lighting is another parameter set.
+    let mut resume = base.to_vec();
+    resume.push("--resume");
+    let err = fails(&resume);
+    assert!(err.contains("checkpoint"), "{err}");
+}

@@ -256,7 +256,7 @@ impl TabulatedNdf {
                 })
                 .sum()
         };
-        golden_section(cost, (0.002f32).ln(), (1.5f32).ln()).exp()
+        golden_section(cost, (0.002f32).ln(), (1.5f32).ln(), 60).exp()
     }
 }
 
@@ -324,12 +324,19 @@ fn energy_angle(d: &dyn Fn(f32) -> f32, lim: f32, energy: f32) -> f32 {
     (((k - 1) as f64 + f) * h) as f32
 }
 
-fn golden_section(f: impl Fn(f32) -> f32, mut a: f32, mut b: f32) -> f32 {
+/// The minimiser of a unimodal `f` on `[a, b]` by `iterations` golden-section steps (the
+/// midpoint of the last bracket).
+pub(crate) fn golden_section(
+    f: impl Fn(f32) -> f32,
+    mut a: f32,
+    mut b: f32,
+    iterations: usize,
+) -> f32 {
     let g = 0.618_034f32;
     let mut c = b - g * (b - a);
     let mut d = a + g * (b - a);
     let (mut fc, mut fd) = (f(c), f(d));
-    for _ in 0..60 {
+    for _ in 0..iterations {
         if fc < fd {
             b = d;
             d = c;

@@ -43,6 +43,15 @@ pub struct ReconstructArgs {
     /// A JSON file of `Params` overrides (any subset of the keys in result.json "params").
     #[arg(long)]
     pub params: Option<PathBuf>,
+    /// The lighting, where it is known (an HDR light probe shot with the capture, in the
+    /// environment-map convention of the formats spec; a path or a procedural name): it is
+    /// held fixed and only the materials are recovered, in its units. Sets the
+    /// `lighting_given` key, and `analytic_lobes` 0.3 unless the `--params` file sets it.
+    #[arg(long)]
+    pub lighting: Option<String>,
+    /// Cube-map size the given `--lighting` is resampled to.
+    #[arg(long, default_value_t = 64)]
+    pub lighting_n: usize,
 }
 
 /// indicatif behind the core's `Progress` trait.
@@ -137,18 +146,42 @@ pub fn load_traces(capture: &Path, points: &str) -> anyhow::Result<(Capture, Tra
     Ok((capture, traces))
 }
 
+/// `analytic_lobes` where the lighting is given: given the true lighting, the issue's
+/// 128x128-point patchwork relights at 7.8% with it against 16.2% without (ARCHITECTURE).
+pub const GIVEN_LIGHTING_ANALYTIC_LOBES: f32 = 0.3;
+
 /// Runs the command.
 pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
     let mut stages = Stages::default();
     stages.start("preprocessing");
+    let given = match &a.lighting {
+        Some(spec) => Some(
+            super::load_env(spec, a.lighting_n, 1.0)
+                .with_context(|| format!("--lighting {spec}"))?
+                .1,
+        ),
+        None => None,
+    };
     let (capture, traces) = load_traces(&a.capture, &a.points)?;
     let mut params = load_params(
         a.params.as_deref(),
         Params {
             seed: a.seed,
+            lighting_given: given.is_some(),
+            analytic_lobes: match given {
+                Some(_) => GIVEN_LIGHTING_ANALYTIC_LOBES,
+                None => Params::default().analytic_lobes,
+            },
             ..Params::default()
         },
     )?;
+    if params.lighting_given != given.is_some() {
+        bail!(
+            "the `lighting_given` key says {} but --lighting is {}: give the lighting with --lighting",
+            params.lighting_given,
+            if given.is_some() { "given" } else { "missing" }
+        );
+    }
     if let Some(n) = a.iterations {
         params.iterations = n;
     }
@@ -209,6 +242,9 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
         ck
     } else {
         let mut ck = solver.initialise()?;
+        if let Some(env) = &given {
+            solver.use_given_lighting(&mut ck, env);
+        }
         ck.seconds.preprocessing = preprocessing_s;
         save_checkpoint(&cpath, &ck)?;
         ck

@@ -164,6 +164,19 @@ pub struct Params {
     /// excess of its own squared residual. 0: off (as in older parameter files).
     #[serde(default)]
     pub lobe_consensus: f32,
+    /// Analytic lobes in the final maps ([`Solver::analytic_lobes`]; not in the paper): a
+    /// point takes the best analytic lobe fitted to its trace under the final lighting
+    /// where, with its albedos refitted, that leaves at most `1 +` this times its own
+    /// lobe's squared residual. 0: off (as in older parameter files).
+    #[serde(default)]
+    pub analytic_lobes: f32,
+    /// The lighting is given (`afm reconstruct --lighting`, e.g. an HDR light probe shot
+    /// with the capture) and held fixed ([`Solver::use_given_lighting`]; not in the
+    /// paper): no §4.3 solve, no normalisation or white balance, so the albedos come out
+    /// in the given lighting's units, and the object-wide model selection is made in
+    /// every albedo stage under it.
+    #[serde(default)]
+    pub lighting_given: bool,
     /// Eq. 17's `rho'` leaves this fraction of the initial lighting's texels at zero (0:
     /// the paper's minimum; see [`init::diffuse_correction`]). Our initial lighting has
     /// over 10% of its texels at exactly zero, so the minimum removes nothing and broad
@@ -396,6 +409,8 @@ impl Default for Params {
             refine: true,
             refine_sharpened: true,
             lobe_consensus: 0.3,
+            analytic_lobes: 0.0,
+            lighting_given: false,
             diffuse_correction_quantile: 0.3,
             refine_observations: 160,
             refine_pooling: 1.0,
@@ -505,7 +520,8 @@ pub struct PointState {
 }
 
 impl PointState {
-    fn ndf(&self) -> TabulatedNdf {
+    /// The point's NDF.
+    pub fn ndf(&self) -> TabulatedNdf {
         TabulatedNdf {
             lambda_rad: self.lambda_rad,
             samples: self.ndf,
@@ -562,6 +578,7 @@ impl Checkpoint {
         p.densify_observations = self.params.densify_observations;
         p.densify_refine_observations = self.params.densify_refine_observations;
         p.lobe_consensus = self.params.lobe_consensus;
+        p.analytic_lobes = self.params.analytic_lobes;
         p == self.params
     }
 }
@@ -961,6 +978,15 @@ impl<'a> Solver<'a> {
         Ok(ck)
     }
 
+    /// Replaces the checkpoint's lighting with a given one, held fixed from then on
+    /// ([`Params::lighting_given`]): as it comes (no normalisation or white balance), and
+    /// every albedo refitted under it (§4.2) so that they are in its units.
+    pub fn use_given_lighting(&self, ck: &mut Checkpoint, env: &CubeMap) {
+        ck.lighting_n = env.n;
+        ck.lighting = env.data.iter().map(|v| v.to_array()).collect();
+        self.albedo_stage(ck);
+    }
+
     /// Normalises the lighting (mean luminance 1, gray-world white balance) and rescales
     /// the albedos so that every prediction is unchanged.
     fn set_lighting(&self, ck: &mut Checkpoint, env: CubeMap) {
@@ -1069,7 +1095,8 @@ impl<'a> Solver<'a> {
     /// diffuse-only model under its own lighting ([`Params::specular_min_gain_own_lighting`])
     /// rather than in every albedo stage under the current lighting.
     fn selection_deferred(&self) -> bool {
-        self.params.specular_min_gain_global > 0.0
+        !self.params.lighting_given
+            && self.params.specular_min_gain_global > 0.0
             && self.params.specular_min_gain_own_lighting > 0.0
             && self.params.diffuse_only_lighting_n > 0
     }
@@ -1593,6 +1620,25 @@ impl<'a> Solver<'a> {
         only: Option<&[bool]>,
         observations_cap: usize,
     ) {
+        let out = self.refine_fits(ck, specular_lighting, only, observations_cap, 0.0);
+        for (ps, r) in ck.points.iter_mut().zip(out) {
+            if let Some(ndf) = r.and_then(|r| r.ndf) {
+                ps.ndf = ndf.samples;
+            }
+        }
+    }
+
+    /// The refinement's fits ([`refine::refine_point_pooled`]) of the points `only` marks
+    /// (all where `None`) that have a lobe, without applying them; `parametric_tolerance`
+    /// as there (infinite: the best analytic lobe wherever one is found).
+    fn refine_fits(
+        &self,
+        ck: &Checkpoint,
+        specular_lighting: Option<&CubeMap>,
+        only: Option<&[bool]>,
+        observations_cap: usize,
+        parametric_tolerance: f32,
+    ) -> Vec<Option<refine::Refined>> {
         let tr = self.traces;
         let env_map = Self::lighting_map(ck);
         let env = Lighting::new(env_map.clone());
@@ -1634,7 +1680,7 @@ impl<'a> Solver<'a> {
         };
         let pool_cap = (cap / k.max(1)).max(8);
         let points = &ck.points;
-        let out: Vec<Option<refine::Refined>> = points
+        points
             .par_iter()
             .enumerate()
             .map(|(p, ps)| {
@@ -1680,16 +1726,10 @@ impl<'a> Solver<'a> {
                     core,
                     &shadow,
                     self.params.refine_smoothness,
+                    parametric_tolerance,
                 )
             })
-            .collect();
-        for (ps, r) in ck.points.iter_mut().zip(out) {
-            if let Some(r) = r {
-                if let Some(ndf) = r.ndf {
-                    ps.ndf = ndf.samples;
-                }
-            }
-        }
+            .collect()
     }
 
     /// Whether the albedo stage evaluates the lobes with shadowing: from the previous
@@ -1975,15 +2015,20 @@ impl<'a> Solver<'a> {
                 if specular { "kept" } else { "dropped" }
             ));
         }
-        if !specular && self.params.diffuse_only_lighting_n > 0 {
+        let given_lighting = self.params.lighting_given;
+        if !specular && self.params.diffuse_only_lighting_n > 0 && !given_lighting {
             stats.diffuse_only_lighting = self.fit_diffuse_only_lighting(ck);
         }
         stats.seconds_albedo = t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let start = Self::lighting_map(ck);
-        let (env, levels) = self.solve_lighting(ck, &start, Some(&start), it)?;
-        self.set_lighting(ck, env);
-        if self.params.low_frequency_lighting {
+        let mut levels = Vec::new();
+        if !given_lighting {
+            let start = Self::lighting_map(ck);
+            let solved = self.solve_lighting(ck, &start, Some(&start), it)?;
+            levels = solved.1;
+            self.set_lighting(ck, solved.0);
+        }
+        if self.params.low_frequency_lighting && !given_lighting {
             let (env, lf) = self.correct_low_frequency(ck);
             self.progress.message(&format!(
                 "  low-frequency lighting correction: {} rows, RMS residual {:.4} -> {:.4}",
@@ -2152,8 +2197,11 @@ impl<'a> Solver<'a> {
             albedo_s += t.elapsed().as_secs_f64();
         }
         let t = Instant::now();
+        let analytic = self.analytic_lobes(&mut ck, cap, specular);
+        ndf_s += analytic.1;
+        self.conserve_energy(&mut ck, cap);
         self.lobe_consensus(&mut ck, cap, specular);
-        albedo_s += t.elapsed().as_secs_f64();
+        albedo_s += t.elapsed().as_secs_f64() - analytic.1;
         ck.seconds.ndf += ndf_s;
         ck.seconds.albedo += albedo_s;
         self.progress.message(&format!(
@@ -2162,6 +2210,144 @@ impl<'a> Solver<'a> {
             tr.n_points()
         ));
         self.reconstruction(ck, edges)
+    }
+
+    /// Analytic lobes (not in the paper). Every point with a lobe gets the best analytic
+    /// lobe for its trace ([`refine::refine_point_pooled`] under the final lighting, the
+    /// refinement's observations and pooling, on at most `densify_refine_observations`
+    /// frames) and refits its albedos (§4.2, on at most `cap` frames); it keeps that lobe
+    /// where the squared residual is at most `1 + analytic_lobes` times that of its own
+    /// lobe with its albedos refitted the same way, and otherwise gets its state back as
+    /// it came. The monotone table fits whatever its trace carries, a spike or a
+    /// staircase included, where a smooth lobe explains it nearly as well. `specular` is
+    /// the object-wide decision already made. Returns how many points changed and the
+    /// seconds its lobe fits took.
+    pub fn analytic_lobes(&self, ck: &mut Checkpoint, cap: usize, specular: bool) -> (usize, f64) {
+        let tol = self.params.analytic_lobes as f64;
+        if tol <= 0.0 || !specular || !self.params.refine {
+            return (0, 0.0);
+        }
+        let t = Instant::now();
+        let sharp = self
+            .params
+            .refine_sharpened
+            .then(|| self.enhanced_lighting(ck, self.params.refine_max_n).0);
+        let refine_cap = match self.params.densify_refine_observations {
+            0 => self.params.refine_observations,
+            c => c,
+        };
+        let has_lobe = |ps: &PointState| ps.seen && ps.rho_s.iter().any(|v| *v > 0.0);
+        let only: Vec<bool> = ck.points.iter().map(has_lobe).collect();
+        let fits = self.refine_fits(ck, sharp.as_ref(), Some(&only), refine_cap, f32::INFINITY);
+        let ndf_s = t.elapsed().as_secs_f64();
+        let candidate: Vec<bool> = fits
+            .iter()
+            .map(|f| f.is_some_and(|f| f.parametric && f.ndf.is_some()))
+            .collect();
+        if !candidate.iter().any(|c| *c) {
+            return (0, ndf_s);
+        }
+        let lobes: Vec<Option<TabulatedNdf>> = fits
+            .iter()
+            .map(|f| f.filter(|f| f.parametric).and_then(|f| f.ndf))
+            .collect();
+        let changed = self.trial_lobes(ck, &candidate, &lobes, cap, tol);
+        self.progress.message(&format!(
+            "analytic lobes: {changed} of {} points took the analytic lobe fitted to their trace",
+            candidate.iter().filter(|c| **c).count()
+        ));
+        (changed, ndf_s)
+    }
+
+    /// Energy conservation where the lighting is given ([`Params::lighting_given`]; not in
+    /// the paper). The albedos are then in absolute units, so a point whose normal-incidence
+    /// reflectance `rho_d + F(0) rho_s` (luminance) passes 1 is a fit to something its
+    /// own material does not reflect (at a material border, the neighbour's highlight
+    /// mixed into its pixels), which relights as a glint hundreds of times too bright.
+    /// Such a point takes the NDF of its nearest neighbour that conserves energy and
+    /// refits its albedos (§4.2, on at most `cap` frames); where that still passes 1, its
+    /// specular albedo is scaled down to conserve energy. Returns how many points it
+    /// changed.
+    pub fn conserve_energy(&self, ck: &mut Checkpoint, cap: usize) -> usize {
+        if !self.params.lighting_given {
+            return 0;
+        }
+        let f0 = fresnel_dielectric(1.0, FRESNEL_IOR);
+        let reflectance = |ps: &PointState| {
+            luminance(Vec3::from_array(ps.rho_d)) + f0 * luminance(Vec3::from_array(ps.rho_s))
+        };
+        let bad: Vec<bool> = ck
+            .points
+            .iter()
+            .map(|ps| ps.seen && reflectance(ps) > 1.0)
+            .collect();
+        let count = bad.iter().filter(|b| **b).count();
+        if count == 0 {
+            return 0;
+        }
+        let nbrs = self.neighbours();
+        let before = ck.points.clone();
+        for p in (0..ck.points.len()).filter(|&p| bad[p]) {
+            let donor = nbrs
+                .get(p)
+                .into_iter()
+                .flatten()
+                .map(|&q| q as usize)
+                .find(|&q| {
+                    let s = &before[q];
+                    !bad[q] && s.seen && s.rho_s.iter().any(|v| *v > 0.0)
+                });
+            if let Some(q) = donor {
+                ck.points[p].ndf = before[q].ndf;
+                ck.points[p].lambda_rad = before[q].lambda_rad;
+            }
+        }
+        self.albedo_stage_only(ck, Some(&bad), cap, Some(true));
+        for ps in ck
+            .points
+            .iter_mut()
+            .filter(|ps| ps.seen && reflectance(ps) > 1.0)
+        {
+            let rd = luminance(Vec3::from_array(ps.rho_d));
+            let rs = luminance(Vec3::from_array(ps.rho_s)).max(1e-30);
+            let k = ((1.0 - rd).max(0.0) / (f0 * rs)).min(1.0);
+            ps.rho_s = (Vec3::from_array(ps.rho_s) * k).to_array();
+        }
+        self.progress.message(&format!(
+            "energy conservation: {count} points reflected more than they received and took a neighbour's lobe"
+        ));
+        count
+    }
+
+    /// Tries `lobes[p]` at every `candidate` point: its albedos refitted with its own lobe
+    /// and with the new one (§4.2, on at most `cap` frames), it keeps the new lobe where
+    /// the squared residual is at most `1 + tol` times its own's, and otherwise gets its
+    /// state back as it came. Returns how many points changed.
+    fn trial_lobes(
+        &self,
+        ck: &mut Checkpoint,
+        candidate: &[bool],
+        lobes: &[Option<TabulatedNdf>],
+        cap: usize,
+        tol: f64,
+    ) -> usize {
+        let before = ck.points.clone();
+        let (r_own, _) = self.albedo_stage_only(ck, Some(candidate), cap, Some(true));
+        for (ps, lobe) in ck.points.iter_mut().zip(lobes) {
+            if let Some(ndf) = lobe {
+                ps.ndf = ndf.samples;
+                ps.lambda_rad = ndf.lambda_rad;
+            }
+        }
+        let (r_new, _) = self.albedo_stage_only(ck, Some(candidate), cap, Some(true));
+        let mut changed = 0;
+        for p in (0..ck.points.len()).filter(|&p| candidate[p]) {
+            match (r_own[p], r_new[p]) {
+                (Some(a), Some(b)) if b.0 <= (1.0 + tol) * a.0 => changed += 1,
+                _ => ck.points[p] = before[p].clone(),
+            }
+        }
+        changed
     }
 
     /// The lobe consensus (not in the paper). Each point with a lobe and its neighbours
@@ -2227,25 +2413,11 @@ impl<'a> Solver<'a> {
         if !candidate.iter().any(|c| *c) {
             return 0;
         }
-        let before = ck.points.clone();
-        let (r_own, _) = self.albedo_stage_only(ck, Some(&candidate), cap, Some(true));
-        for (p, m) in medoid.iter().enumerate() {
-            if let Some(m) = *m {
-                ck.points[p].ndf = before[m].ndf;
-                ck.points[p].lambda_rad = before[m].lambda_rad;
-            }
-        }
-        let (r_new, _) = self.albedo_stage_only(ck, Some(&candidate), cap, Some(true));
-        let mut changed = 0;
-        for p in 0..ck.points.len() {
-            if !candidate[p] {
-                continue;
-            }
-            match (r_own[p], r_new[p]) {
-                (Some(a), Some(b)) if b.0 <= (1.0 + tol) * a.0 => changed += 1,
-                _ => ck.points[p] = before[p].clone(),
-            }
-        }
+        let lobes: Vec<Option<TabulatedNdf>> = medoid
+            .iter()
+            .map(|m| m.map(|m| ck.points[m].ndf()))
+            .collect();
+        let changed = self.trial_lobes(ck, &candidate, &lobes, cap, tol);
         self.progress.message(&format!(
             "lobe consensus: {changed} of {} points that differ from their neighbourhood's medoid lobe took it",
             candidate.iter().filter(|c| **c).count()
@@ -2272,7 +2444,11 @@ impl<'a> Solver<'a> {
         if ck.iteration > 0 {
             let specular = Self::specular_decision(&ck);
             let (_, kept) = self.albedo_stage_only(&mut ck, None, 0, specular);
+            let (_, ndf_s) = self.analytic_lobes(&mut ck, 0, kept);
+            ck.seconds.ndf += ndf_s;
+            self.conserve_energy(&mut ck, 0);
             self.lobe_consensus(&mut ck, 0, kept);
+            ck.seconds.albedo -= ndf_s;
         }
         ck.seconds.albedo += t.elapsed().as_secs_f64();
         self.reconstruction(ck, edges)
@@ -2311,6 +2487,7 @@ mod tests {
         assert!(with(&|p| p.densify_observations = 0));
         assert!(with(&|p| p.densify_refine_observations = 0));
         assert!(with(&|p| p.lobe_consensus = 0.0));
+        assert!(with(&|p| p.analytic_lobes = 0.5));
         // What the alternation reads is refused, even where the final pass reads it too.
         assert!(!with(&|p| p.seed = 7));
         assert!(!with(&|p| p.refine_observations = 40));

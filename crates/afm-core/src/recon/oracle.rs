@@ -484,6 +484,15 @@ pub fn run(
         given_lighting = Some(solver.maps_of(&ck));
         push_material_errors(&mut rows, e, truth, &solver.maps_of(&ck));
         row(&mut rows, e, "objective", solver.objective(&ck));
+        if solver.params.analytic_lobes > 0.0 {
+            // The final maps' analytic lobes, as a reconstruction ends with them.
+            let (changed, _) = solver.analytic_lobes(&mut ck, 0, true);
+            let e = "NDF + refine + albedo + analytic | true lighting";
+            row(&mut rows, e, "points changed", changed as f64);
+            given_lighting = Some(solver.maps_of(&ck));
+            push_material_errors(&mut rows, e, truth, &solver.maps_of(&ck));
+            row(&mut rows, e, "objective", solver.objective(&ck));
+        }
         if solver.params.lobe_consensus > 0.0 {
             // The final maps' lobe consensus, as a reconstruction ends with it (the
             // truth's lobes kept: the object-wide selection is not what is tested here).

@@ -84,6 +84,9 @@ pub struct Refined {
     /// `None` when the fit found no specular lobe (`Dbar = 0`).
     pub ndf: Option<TabulatedNdf>,
     pub rho_s_lum: f32,
+    /// The lobe is the analytic shape [`best_parametric`] found, which fitted the trace
+    /// within the tolerance of the tabulated fit.
+    pub parametric: bool,
 }
 
 /// `A_k(t)` for one observation (luminance). The footprint is integrated on the level
@@ -155,7 +158,7 @@ pub fn refine_point(
     core_rad: f32,
     shadow: &ShadowTable,
 ) -> Option<Refined> {
-    refine_point_pooled(obs, &[], light, lambda_rad, core_rad, shadow, 0.0)
+    refine_point_pooled(obs, &[], light, lambda_rad, core_rad, shadow, 0.0, 0.0)
 }
 
 /// A neighbour's observation lent to a point's fit: its luminance with the neighbour's
@@ -179,9 +182,11 @@ pub fn refine_point_pooled(
     core_rad: f32,
     shadow: &ShadowTable,
     smoothness: f32,
+    parametric_tolerance: f32,
 ) -> Option<Refined> {
     const NV: usize = NDF_SAMPLES + 1;
     let mut eq = NormalEquations::new(NV);
+    let mut btb = 0.0f64;
     // One row: the diffuse column, then the u-columns (Dbar_k = sum_{j >= k} u_j, so
     // column j of u is sum_{k <= j} a_k).
     let mut add = |n: Vec3, wo: Vec3, diffuse: f32, observed: f32, weight: f32| {
@@ -194,6 +199,7 @@ pub fn refine_point_pooled(
             row[1 + j] = acc;
         }
         eq.add_row(&row, observed as f64, weight as f64);
+        btb += weight as f64 * (observed as f64).powi(2);
     };
     for o in pooled {
         add(
@@ -216,6 +222,8 @@ pub fn refine_point_pooled(
     if obs.len() < 4 {
         return None;
     }
+    // The data's own equations, before the prior and the ridge, to compare fits by.
+    let data = eq.clone();
     // The smoothness prior: rows on the second differences of Dbar, which are the first
     // differences of u (`Dbar_{k-1} - 2 Dbar_k + Dbar_{k+1} = u_{k-1} - u_k`), weighted
     // relative to the mean diagonal of the u-block of the data's normal equations.
@@ -245,11 +253,168 @@ pub fn refine_point_pooled(
         ndf.samples[k] = acc as f32;
     }
     let rho = ndf.normalize();
-    Some(Refined {
+    let tabulated = Refined {
         rho_d_lum: x[0].max(0.0) as f32,
         ndf: rho.map(|_| ndf),
         rho_s_lum: rho.unwrap_or(0.0),
-    })
+        parametric: false,
+    };
+    if parametric_tolerance > 0.0 && tabulated.ndf.is_some() {
+        let own = squared_residual(&data, btb, &x);
+        if let Some((res, fit)) = best_parametric(&data, btb, lambda_rad) {
+            // A fit within 0.5% RMS of the data is as good as exact: the integrals'
+            // discretisation leaves that much.
+            if res <= (1.0 + parametric_tolerance as f64) * own + 2.5e-5 * btb {
+                return Some(fit);
+            }
+        }
+    }
+    Some(tabulated)
+}
+
+/// `|A x - b|^2` (weighted) from the normal equations and `b^T W b`.
+fn squared_residual(eq: &NormalEquations, btb: f64, x: &[f64]) -> f64 {
+    let n = eq.n;
+    let mut r = btb;
+    for i in 0..n {
+        let mut ax = 0.0;
+        for j in 0..n {
+            ax += eq.ata[i * n + j] * x[j];
+        }
+        r += x[i] * ax - 2.0 * x[i] * eq.atb[i];
+    }
+    r.max(0.0)
+}
+
+/// The analytic lobe shapes the refinement tries against its tabulated fit
+/// ([`best_parametric`]): generalised Trowbridge-Reitz `1 / (1 + (a^2 - 1) cos^2)^gamma`
+/// for `gamma` 1, 1.5, 2 (GGX) and 3, and Beckmann (the limit of large `gamma`).
+pub const PARAMETRIC_FAMILIES: [f32; 5] = [1.0, 1.5, 2.0, 3.0, f32::INFINITY];
+
+/// An analytic lobe shape (unnormalised): GTR of exponent `gamma`, Beckmann for an
+/// infinite one, of roughness `alpha`.
+pub fn parametric_shape(gamma: f32, alpha: f32, theta_h_rad: f32) -> f32 {
+    if gamma.is_infinite() {
+        let t = theta_h_rad.tan();
+        let c2 = theta_h_rad.cos().powi(2);
+        return (-(t * t) / (alpha * alpha)).exp() / (c2 * c2).max(1e-12);
+    }
+    let c2 = theta_h_rad.cos().powi(2);
+    (1.0 + (alpha * alpha - 1.0) * c2).max(1e-12).powf(-gamma)
+}
+
+/// The best fit of `(rho_d, Dbar = s D)` with `D` an analytic shape of
+/// [`PARAMETRIC_FAMILIES`] tabulated on the point's 32 samples: every family on a grid of
+/// roughness (0.004-1.2, logarithmic; lobes whose half maximum is within the first sample
+/// spacing are skipped), then a golden-section search around the best. Each
+/// candidate costs one product with the normal equations, so the search is cheap next to
+/// building them. Returns the squared residual and the fit.
+fn best_parametric(eq: &NormalEquations, btb: f64, lambda_rad: f32) -> Option<(f64, Refined)> {
+    const GRID: usize = 48;
+    let (lo, hi) = (0.004f32.ln(), 1.2f32.ln());
+    let alpha_at = |t: f32| (lo + (hi - lo) * t).exp();
+    let eval = |gamma: f32, alpha: f32| -> Option<(f64, f64, f64, TabulatedNdf)> {
+        let mut ndf = TabulatedNdf {
+            lambda_rad,
+            samples: [0.0; NDF_SAMPLES],
+        };
+        for k in 0..NDF_SAMPLES {
+            ndf.samples[k] = parametric_shape(gamma, alpha, ndf.sample_angle_rad(k));
+        }
+        let peak = ndf.samples[0];
+        if !(peak.is_finite() && peak > 0.0) {
+            return None;
+        }
+        for v in &mut ndf.samples {
+            *v /= peak;
+        }
+        // A core narrower than the samples' spacing is not that lobe on the table but a
+        // spike of the hat at 0, which no trace resolves.
+        if ndf.samples[1] < 0.5 {
+            return None;
+        }
+        let (r, rd, s) = fit_scaled(eq, btb, &ndf.samples)?;
+        Some((r, rd, s, ndf))
+    };
+    let mut best: Option<(f64, f32, f32)> = None;
+    for &gamma in &PARAMETRIC_FAMILIES {
+        for i in 0..GRID {
+            let t = i as f32 / (GRID - 1) as f32;
+            if let Some((r, ..)) = eval(gamma, alpha_at(t)) {
+                if best.is_none_or(|b| r < b.0) {
+                    best = Some((r, gamma, t));
+                }
+            }
+        }
+    }
+    let (_, gamma, t0) = best?;
+    let dt = 1.0 / (GRID - 1) as f32;
+    let cost = |t: f32| eval(gamma, alpha_at(t)).map_or(f32::INFINITY, |e| e.0 as f32);
+    let t = crate::ndf::golden_section(cost, (t0 - dt).max(0.0), (t0 + dt).min(1.0), 16);
+    let t = if cost(t0) <= cost(t) { t0 } else { t };
+    let (r, rd, s, mut ndf) = eval(gamma, alpha_at(t))?;
+    let rho = ndf.normalize()?;
+    Some((
+        r,
+        Refined {
+            rho_d_lum: rd as f32,
+            ndf: Some(ndf),
+            rho_s_lum: (s * rho as f64) as f32,
+            parametric: true,
+        },
+    ))
+}
+
+/// The non-negative least-squares fit of `(rho_d, s)` with `Dbar = s d` for a fixed
+/// table `d` (`d_0 = 1`): the squared residual, `rho_d` and `s`.
+fn fit_scaled(eq: &NormalEquations, btb: f64, d: &[f32; NDF_SAMPLES]) -> Option<(f64, f64, f64)> {
+    let n = eq.n;
+    // u_j = d_j - d_{j+1}: the table in the u-coordinates of the equations.
+    let mut v = vec![0.0f64; n];
+    for j in 0..NDF_SAMPLES {
+        let next = if j + 1 < NDF_SAMPLES { d[j + 1] } else { 0.0 };
+        v[1 + j] = (d[j] - next) as f64;
+    }
+    let a = |i: usize, j: usize| eq.ata[i * n + j];
+    let a00 = a(0, 0);
+    let (mut a0v, mut avv, mut bv) = (0.0, 0.0, 0.0);
+    for i in 1..n {
+        if v[i] == 0.0 {
+            continue;
+        }
+        a0v += a(0, i) * v[i];
+        bv += eq.atb[i] * v[i];
+        let mut s = 0.0;
+        for j in 1..n {
+            s += a(i, j) * v[j];
+        }
+        avv += v[i] * s;
+    }
+    let b0 = eq.atb[0];
+    let res = |x0: f64, x1: f64| {
+        (btb + x0 * x0 * a00 + 2.0 * x0 * x1 * a0v + x1 * x1 * avv - 2.0 * (x0 * b0 + x1 * bv))
+            .max(0.0)
+    };
+    if avv.is_nan() || avv <= 0.0 {
+        return None;
+    }
+    let mut cands = vec![(0.0, (bv / avv).max(0.0))];
+    if a00 > 0.0 {
+        cands.push(((b0 / a00).max(0.0), 0.0));
+        let det = a00 * avv - a0v * a0v;
+        if det > 1e-12 * a00 * avv {
+            let x0 = (b0 * avv - bv * a0v) / det;
+            let x1 = (a00 * bv - a0v * b0) / det;
+            if x0 >= 0.0 && x1 >= 0.0 {
+                cands.push((x0, x1));
+            }
+        }
+    }
+    let (x0, x1) = cands
+        .into_iter()
+        .filter(|c| c.1 > 0.0)
+        .min_by(|p, q| res(p.0, p.1).total_cmp(&res(q.0, q.1)))?;
+    Some((res(x0, x1), x0, x1))
 }
 
 /// Up to `k` nearest other points of each point (object space, a uniform grid), within
@@ -434,6 +599,7 @@ mod tests {
                 core,
                 &brdf.shadow,
                 smoothness,
+                0.0,
             );
             ndf_error(&f.unwrap().ndf.unwrap(), &truth)
         };
@@ -443,6 +609,102 @@ mod tests {
             smooth < 0.12 && smooth < rough,
             "NDF error {smooth} (alone {rough})"
         );
+    }
+
+    #[test]
+    fn an_analytic_lobe_replaces_the_table_where_it_explains_the_trace() {
+        // Exact traces of a GGX 0.12 lobe: the search must find an analytic shape that fits
+        // within 5% of the monotone table's residual, and its lobe must be at least as
+        // close to the truth as the table's.
+        let truth = TabulatedNdf::ggx(0.12);
+        let (light, brdf, obs) = studio_observations(truth);
+        let core = truth.half_max_rad();
+        let fit = |tol: f32| {
+            refine_point_pooled(
+                &obs,
+                &[],
+                &light,
+                truth.lambda_rad,
+                core,
+                &brdf.shadow,
+                0.0,
+                tol,
+            )
+            .unwrap()
+        };
+        let (table, analytic) = (fit(0.0), fit(0.05));
+        assert!(!table.parametric);
+        assert!(analytic.parametric, "no analytic lobe was kept");
+        let (e_table, e_analytic) = (
+            ndf_error(&table.ndf.unwrap(), &truth),
+            ndf_error(&analytic.ndf.unwrap(), &truth),
+        );
+        assert!(
+            e_analytic < 0.05 && e_analytic <= e_table,
+            "NDF error: analytic {e_analytic}, table {e_table}"
+        );
+        assert!(
+            (analytic.rho_s_lum - 6.0).abs() < 0.3 && (analytic.rho_d_lum - 0.3).abs() < 0.02,
+            "rho_s {}, rho_d {}",
+            analytic.rho_s_lum,
+            analytic.rho_d_lum
+        );
+    }
+
+    #[test]
+    fn the_table_stays_where_no_analytic_lobe_explains_the_trace() {
+        // A flat-topped lobe (constant to 0.1 rad, falling linearly to zero at 0.2): no
+        // analytic shape has a plateau, so the table must be kept, and close to the truth.
+        let mut truth = TabulatedNdf::from_fn(0.31, |t| (2.0 - t / 0.1).clamp(0.0, 1.0));
+        truth.normalize();
+        let (light, brdf, obs) = studio_observations(truth);
+        let fit = refine_point_pooled(
+            &obs,
+            &[],
+            &light,
+            truth.lambda_rad,
+            truth.half_max_rad(),
+            &brdf.shadow,
+            0.0,
+            0.05,
+        )
+        .unwrap();
+        assert!(!fit.parametric, "an analytic lobe replaced a plateau");
+        let err = ndf_error(&fit.ndf.unwrap(), &truth);
+        assert!(err < 0.15, "NDF error {err}");
+    }
+
+    #[test]
+    fn the_analytic_shapes_are_the_named_lobes() {
+        // GTR 2 is GGX and the infinite exponent Beckmann, up to normalisation.
+        for &t in &[0.0f32, 0.1, 0.3, 0.7] {
+            let ratio = |a: f32, b: f32| a / b;
+            let g0 = ratio(parametric_shape(2.0, 0.2, t), crate::ndf::ggx_d(0.2, t));
+            let g1 = ratio(parametric_shape(2.0, 0.2, 0.0), crate::ndf::ggx_d(0.2, 0.0));
+            assert!((g0 / g1 - 1.0).abs() < 1e-4, "GGX at {t}");
+            let b0 = ratio(
+                parametric_shape(f32::INFINITY, 0.2, t),
+                crate::ndf::beckmann_d(0.2, t),
+            );
+            let b1 = ratio(
+                parametric_shape(f32::INFINITY, 0.2, 0.0),
+                crate::ndf::beckmann_d(0.2, 0.0),
+            );
+            assert!((b0 / b1 - 1.0).abs() < 1e-4, "Beckmann at {t}");
+        }
+    }
+
+    /// A point (`rho_d` 0.3, `rho_s` 6, NDF `truth`) turning about two axes under the
+    /// procedural studio: the refinement's lighting, the BRDF and 240 exact observations.
+    fn studio_observations(
+        truth: TabulatedNdf,
+    ) -> (RefineLighting, Microfacet, Vec<RefineObservation>) {
+        let env_map = Procedural::Studio.to_cubemap(64);
+        let env = Lighting::new(env_map.clone());
+        let brdf = Microfacet::new(Vec3::splat(0.3), Vec3::splat(6.0), truth);
+        let n0 = Vec3::new(0.2, 0.3, 1.0).normalize();
+        let obs = turning_observations(&env, &brdf, n0, 240, 1);
+        (RefineLighting::new(&env_map), brdf, obs)
     }
 
     /// Observations of a point with normal `n0` turning about two axes, with `brdf`
@@ -513,8 +775,17 @@ mod tests {
         let shadow = own.shadow;
         let core = truth.half_max_rad();
         let alone = refine_point(&obs, &light, truth.lambda_rad, core, &shadow).unwrap();
-        let with = refine_point_pooled(&obs, &pooled, &light, truth.lambda_rad, core, &shadow, 0.0)
-            .unwrap();
+        let with = refine_point_pooled(
+            &obs,
+            &pooled,
+            &light,
+            truth.lambda_rad,
+            core,
+            &shadow,
+            0.0,
+            0.0,
+        )
+        .unwrap();
         let e_alone = alone.ndf.map(|n| ndf_error(&n, &truth)).unwrap_or(1.0);
         let e_with = ndf_error(&with.ndf.unwrap(), &truth);
         assert!(e_with < 0.15, "pooled NDF error {e_with}");
