@@ -758,10 +758,11 @@ fn analytic_lobes_mend_staircases_the_trace_does_not_prefer() {
 #[test]
 fn under_a_given_lighting_a_point_that_reflects_more_than_it_receives_takes_a_neighbours_lobe() {
     // A homogeneous glossy sphere at its truth under the true lighting, which is given (so
-    // the albedos are absolute). Spoil one point in seven with a lobe eight times sharper
+    // the albedos are absolute). Spoil one point in forty with a lobe eight times sharper
     // and a specular albedo 500 times the truth's (normal-incidence reflectance far above
     // 1): each must take a neighbour's (true) lobe back and, its albedos refitted under the
-    // true lighting, the true albedos; no other point may change.
+    // true lighting, the true albedos; no other point may change. Spoiled at one point in
+    // seven, the lighting's scale is what is wrong: nothing may change.
     let (_mesh, points, traces, truth, _camera) = glossy_capture();
     let p = Params {
         lighting_given: true,
@@ -772,19 +773,27 @@ fn under_a_given_lighting_a_point_that_reflects_more_than_it_receives_takes_a_ne
     let true_ndf = truth_ck.points[0].ndf;
     let spike = afm_core::ndf::TabulatedNdf::beckmann(0.15 / 8.0);
     let lobed = |p: &afm_core::recon::PointState| p.seen && p.rho_s.iter().any(|v| *v > 0.0);
-    let mut ck = truth_ck.clone();
-    let mut spoiled = vec![false; ck.points.len()];
-    for (p, ps) in ck.points.iter_mut().enumerate() {
-        if lobed(ps) && p % 7 == 0 {
-            ps.ndf = spike.samples;
-            ps.lambda_rad = spike.lambda_rad;
-            ps.rho_s = (Vec3::from_array(ps.rho_s) * 500.0).to_array();
-            spoiled[p] = true;
+    let spoil = |every: usize| {
+        let mut ck = truth_ck.clone();
+        let mut spoiled = vec![false; ck.points.len()];
+        for (p, ps) in ck.points.iter_mut().enumerate() {
+            if lobed(ps) && p % every == 0 {
+                ps.ndf = spike.samples;
+                ps.lambda_rad = spike.lambda_rad;
+                ps.rho_s = (Vec3::from_array(ps.rho_s) * 500.0).to_array();
+                spoiled[p] = true;
+            }
         }
-    }
+        (ck, spoiled)
+    };
+    let (mut many, _) = spoil(7);
+    let before = many.clone();
+    assert_eq!(solver.conserve_energy(&mut many, 0, true), 0);
+    assert_eq!(many, before);
+    let (mut ck, spoiled) = spoil(40);
     let n_spoiled = spoiled.iter().filter(|s| **s).count();
-    assert!(n_spoiled > 20, "{n_spoiled}");
-    assert_eq!(solver.conserve_energy(&mut ck, 0), n_spoiled);
+    assert!(n_spoiled >= 5, "{n_spoiled}");
+    assert_eq!(solver.conserve_energy(&mut ck, 0, true), n_spoiled);
     // What §4.2 gives every point with its true lobe under the true lighting (the forward
     // model's own error at the truth moves it a little off the truth's albedos).
     let mut refit = truth_ck.clone();
@@ -808,7 +817,7 @@ fn under_a_given_lighting_a_point_that_reflects_more_than_it_receives_takes_a_ne
     let free = Solver::new(&traces, params(), &NoProgress);
     let mut ck = truth_ck.clone();
     ck.points[0].rho_s = [1e4; 3];
-    assert_eq!(free.conserve_energy(&mut ck, 0), 0);
+    assert_eq!(free.conserve_energy(&mut ck, 0, true), 0);
 }
 
 #[test]

@@ -1365,9 +1365,13 @@ fn reconstruct_holds_a_given_lighting_and_records_it() {
         "written lighting differs: {}",
         (num / den).sqrt()
     );
-    // Resuming without the lighting is another parameter set.
+    // Resuming without the lighting is another parameter set, and with another lighting
+    // another run.
     let mut resume = base.to_vec();
     resume.push("--resume");
     let err = fails(&resume);
     assert!(err.contains("checkpoint"), "{err}");
+    resume.extend_from_slice(&["--lighting", "sky", "--lighting-n", "16"]);
+    let err = fails(&resume);
+    assert!(err.contains("another lighting"), "{err}");
 }

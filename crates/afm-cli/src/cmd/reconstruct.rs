@@ -162,6 +162,18 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
         ),
         None => None,
     };
+    if let (Some(env), Some(spec)) = (&given, &a.lighting) {
+        let bad = env
+            .data
+            .iter()
+            .position(|v| !(v.is_finite() && v.min_element() >= 0.0));
+        if let Some(k) = bad {
+            bail!("--lighting {spec}: texel {k} of its {}-texel cube map is {} (radiance must be finite and non-negative)", env.n, env.data[k]);
+        }
+        if env.data.iter().all(|v| v.max_element() <= 0.0) {
+            bail!("--lighting {spec}: the lighting is black everywhere");
+        }
+    }
     let (capture, traces) = load_traces(&a.capture, &a.points)?;
     let mut params = load_params(
         a.params.as_deref(),
@@ -227,6 +239,20 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
         }
         // `--iterations` may differ: a resumed run can go on past the old limit (or stop
         // at a lower one); so may the final pass's parameters. Every other one must match.
+        if let (Some(env), Some(spec)) = (&given, &a.lighting) {
+            let same = ck.lighting_n == env.n
+                && ck.lighting.iter().zip(&env.data).all(|(c, e)| {
+                    (glam::Vec3::from_array(*c) - *e).abs().max_element()
+                        <= 1e-6 * e.max_element().max(1.0)
+                });
+            if !same {
+                bail!(
+                    "{}: the checkpoint was made with another lighting than --lighting {spec} at --lighting-n {}; remove it or run without --resume",
+                    cpath.display(),
+                    a.lighting_n
+                );
+            }
+        }
         if ck.input_signature != sig || !ck.resumable_with(&params) {
             bail!(
                 "{}: the checkpoint was made from another capture, point set or parameters; remove it or run without --resume",

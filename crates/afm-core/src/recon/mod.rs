@@ -569,7 +569,8 @@ impl Checkpoint {
     /// parameter must match except `iterations` (a finished run may be continued for
     /// more) and the parameters only the final pass over every point reads
     /// ([`Solver::densify`], [`Solver::finish`]: `densify_refine_ratio`,
-    /// `densify_observations`, `densify_refine_observations`, `lobe_consensus`), which may
+    /// `densify_observations`, `densify_refine_observations`, `lobe_consensus`,
+    /// `analytic_lobes`), which may
     /// be changed to redo that pass alone.
     pub fn resumable_with(&self, params: &Params) -> bool {
         let mut p = params.clone();
@@ -582,6 +583,10 @@ impl Checkpoint {
         p == self.params
     }
 }
+
+/// The largest share of points [`Solver::conserve_energy`] mends; beyond it the given
+/// lighting's scale is taken to be wrong instead.
+pub const ENERGY_MAX_FAILING: f64 = 0.05;
 
 /// The least lobe distance ([`refine::lobe_distance`]) from its neighbourhood's medoid at
 /// which a point's lobe is tried against the medoid's ([`Solver::lobe_consensus`]).
@@ -2199,8 +2204,8 @@ impl<'a> Solver<'a> {
         let t = Instant::now();
         let analytic = self.analytic_lobes(&mut ck, cap, specular);
         ndf_s += analytic.1;
-        self.conserve_energy(&mut ck, cap);
         self.lobe_consensus(&mut ck, cap, specular);
+        self.conserve_energy(&mut ck, cap, specular);
         albedo_s += t.elapsed().as_secs_f64() - analytic.1;
         ck.seconds.ndf += ndf_s;
         ck.seconds.albedo += albedo_s;
@@ -2212,7 +2217,8 @@ impl<'a> Solver<'a> {
         self.reconstruction(ck, edges)
     }
 
-    /// Analytic lobes (not in the paper). Every point with a lobe gets the best analytic
+    /// Analytic lobes (not in the paper). Every point with a lobe that met an edge gets
+    /// the best analytic
     /// lobe for its trace ([`refine::refine_point_pooled`] under the final lighting, the
     /// refinement's observations and pooling, on at most `densify_refine_observations`
     /// frames) and refits its albedos (§4.2, on at most `cap` frames); it keeps that lobe
@@ -2266,10 +2272,13 @@ impl<'a> Solver<'a> {
     /// mixed into its pixels), which relights as a glint hundreds of times too bright.
     /// Such a point takes the NDF of its nearest neighbour that conserves energy and
     /// refits its albedos (§4.2, on at most `cap` frames); where that still passes 1, its
-    /// specular albedo is scaled down to conserve energy. Returns how many points it
-    /// changed.
-    pub fn conserve_energy(&self, ck: &mut Checkpoint, cap: usize) -> usize {
-        if !self.params.lighting_given {
+    /// specular albedo is scaled down (to zero where its diffuse albedo alone passes 1).
+    /// `specular` is the object-wide decision already made (nothing to do without
+    /// lobes). The test assumes the given lighting is in the camera's units: where more
+    /// than [`ENERGY_MAX_FAILING`] of the seen points fail it, the lighting's scale is
+    /// what is wrong, and nothing is changed. Returns how many points it changed.
+    pub fn conserve_energy(&self, ck: &mut Checkpoint, cap: usize, specular: bool) -> usize {
+        if !self.params.lighting_given || !specular {
             return 0;
         }
         let f0 = fresnel_dielectric(1.0, FRESNEL_IOR);
@@ -2283,6 +2292,13 @@ impl<'a> Solver<'a> {
             .collect();
         let count = bad.iter().filter(|b| **b).count();
         if count == 0 {
+            return 0;
+        }
+        let seen = ck.points.iter().filter(|ps| ps.seen).count();
+        if count as f64 > ENERGY_MAX_FAILING * seen as f64 {
+            self.progress.message(&format!(
+                "energy conservation: {count} of {seen} points reflect more than they receive: the given lighting is not in the camera's units (scale it to them); nothing changed"
+            ));
             return 0;
         }
         let nbrs = self.neighbours();
@@ -2446,8 +2462,8 @@ impl<'a> Solver<'a> {
             let (_, kept) = self.albedo_stage_only(&mut ck, None, 0, specular);
             let (_, ndf_s) = self.analytic_lobes(&mut ck, 0, kept);
             ck.seconds.ndf += ndf_s;
-            self.conserve_energy(&mut ck, 0);
             self.lobe_consensus(&mut ck, 0, kept);
+            self.conserve_energy(&mut ck, 0, kept);
             ck.seconds.albedo -= ndf_s;
         }
         ck.seconds.albedo += t.elapsed().as_secs_f64();

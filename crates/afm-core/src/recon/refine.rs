@@ -264,7 +264,9 @@ pub fn refine_point_pooled(
         if let Some((res, fit)) = best_parametric(&data, btb, lambda_rad) {
             // A fit within 0.5% RMS of the data is as good as exact: the integrals'
             // discretisation leaves that much.
-            if res <= (1.0 + parametric_tolerance as f64) * own + 2.5e-5 * btb {
+            if parametric_tolerance.is_infinite()
+                || res <= (1.0 + parametric_tolerance as f64) * own + 2.5e-5 * btb
+            {
                 return Some(fit);
             }
         }
@@ -375,6 +377,11 @@ fn fit_scaled(eq: &NormalEquations, btb: f64, d: &[f32; NDF_SAMPLES]) -> Option<
         let next = if j + 1 < NDF_SAMPLES { d[j + 1] } else { 0.0 };
         v[1 + j] = (d[j] - next) as f64;
     }
+    // Only monotonically decreasing lobes are NDFs here (GTR beyond `alpha` 1 and
+    // Beckmann beyond `1 / sqrt 2` rise away from the pole).
+    if v.iter().any(|u| *u < 0.0) {
+        return None;
+    }
     let a = |i: usize, j: usize| eq.ata[i * n + j];
     let a00 = a(0, 0);
     let (mut a0v, mut avv, mut bv) = (0.0, 0.0, 0.0);
@@ -412,9 +419,9 @@ fn fit_scaled(eq: &NormalEquations, btb: f64, d: &[f32; NDF_SAMPLES]) -> Option<
     }
     let (x0, x1) = cands
         .into_iter()
-        .filter(|c| c.1 > 0.0)
         .min_by(|p, q| res(p.0, p.1).total_cmp(&res(q.0, q.1)))?;
-    Some((res(x0, x1), x0, x1))
+    // Where no lobe fits best, this shape is no candidate.
+    (x1 > 0.0).then(|| (res(x0, x1), x0, x1))
 }
 
 /// Up to `k` nearest other points of each point (object space, a uniform grid), within
