@@ -1328,6 +1328,16 @@ fn reconstruct_holds_a_given_lighting_and_records_it() {
     assert_eq!(result["params"]["lighting_given"], true, "{stderr}");
     let analytic = result["params"]["analytic_lobes"].as_f64().unwrap();
     assert!((analytic - 0.3).abs() < 1e-6, "analytic_lobes {analytic}");
+    let gain = result["params"]["specular_min_gain_global"]
+        .as_f64()
+        .unwrap();
+    let own = result["params"]["specular_min_gain_own_lighting"]
+        .as_f64()
+        .unwrap();
+    assert_eq!(
+        gain, own,
+        "the selection's threshold under a given lighting"
+    );
     let history = &result["stats"]["iterations"];
     assert!(
         history

@@ -46,7 +46,9 @@ pub struct ReconstructArgs {
     /// The lighting, where it is known (an HDR light probe shot with the capture, in the
     /// environment-map convention of the formats spec; a path or a procedural name): it is
     /// held fixed and only the materials are recovered, in its units. Sets the
-    /// `lighting_given` key, and `analytic_lobes` 0.3 unless the `--params` file sets it.
+    /// `lighting_given` key, and unless the `--params` file sets them `analytic_lobes` 0.3
+    /// and `specular_min_gain_global` to `specular_min_gain_own_lighting`'s 0.27 (the
+    /// object-wide selection then compares both models under the same true lighting).
     #[arg(long)]
     pub lighting: Option<String>,
     /// Cube-map size the given `--lighting` is resampled to.
@@ -146,8 +148,8 @@ pub fn load_traces(capture: &Path, points: &str) -> anyhow::Result<(Capture, Tra
     Ok((capture, traces))
 }
 
-/// `analytic_lobes` where the lighting is given: given the true lighting, the issue's
-/// 128x128-point patchwork relights at 7.8% with it against 16.2% without (ARCHITECTURE).
+/// `analytic_lobes` where the lighting is given: with `--lighting`, the issue's
+/// 128x128-point patchwork relights at 10.6% with it against 15.0% without (ARCHITECTURE).
 pub const GIVEN_LIGHTING_ANALYTIC_LOBES: f32 = 0.3;
 
 /// Runs the command.
@@ -183,6 +185,10 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
             analytic_lobes: match given {
                 Some(_) => GIVEN_LIGHTING_ANALYTIC_LOBES,
                 None => Params::default().analytic_lobes,
+            },
+            specular_min_gain_global: match given {
+                Some(_) => Params::default().specular_min_gain_own_lighting,
+                None => Params::default().specular_min_gain_global,
             },
             ..Params::default()
         },
