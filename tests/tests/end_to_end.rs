@@ -724,14 +724,7 @@ fn analytic_lobes_mend_staircases_the_trace_does_not_prefer() {
     let before = ck.points.clone();
     let (changed, _) = solver.analytic_lobes(&mut ck, 0, true);
     let error = |ndf: &afm_core::ndf::TabulatedNdf| -> f64 {
-        let (mut num, mut den) = (0.0f64, 0.0f64);
-        for i in 0..400 {
-            let t = (i as f32 + 0.5) / 400.0 * true_ndf.lambda_rad;
-            let w = (t.sin() * t.cos()) as f64;
-            num += w * ((ndf.eval(t) - true_ndf.eval(t)) as f64).powi(2);
-            den += w * (true_ndf.eval(t) as f64).powi(2);
-        }
-        (num / den).sqrt()
+        afm_core::eval::ndf_pair_error(&true_ndf, ndf).expect("a true lobe")
     };
     let e_stair = error(&stair);
     let mut errors = Vec::new();

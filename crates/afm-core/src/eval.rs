@@ -210,32 +210,38 @@ pub fn ndf_error(truth: &MaterialMaps, result: &MaterialMaps) -> Result<Option<f
         };
         let err = match point_ndf(result, t) {
             None => 1.0,
-            Some(dr) => {
-                let lim = dt.lambda_rad.max(dr.lambda_rad);
-                let (mut num, mut den) = (0.0f64, 0.0f64);
-                for k in 0..NDF_GRID {
-                    let theta = lim * k as f32 / (NDF_GRID - 1) as f32;
-                    let (a, b) = (dt.eval(theta) as f64, dr.eval(theta) as f64);
-                    let end = if k == 0 || k == NDF_GRID - 1 {
-                        0.5
-                    } else {
-                        1.0
-                    };
-                    let w = end * (theta as f64).sin();
-                    num += w * (a - b).powi(2);
-                    den += w * a * a;
-                }
-                if den > 0.0 {
-                    (num / den).sqrt()
-                } else {
-                    continue;
-                }
-            }
+            Some(dr) => match ndf_pair_error(&dt, &dr) {
+                Some(e) => e,
+                None => continue,
+            },
         };
         sum += err;
         count += 1;
     }
     Ok((count > 0).then(|| sum / count as f64))
+}
+
+/// The relative L2 error of one NDF against a true one on the hemisphere of half vectors,
+/// as [`ndf_error`] scores each point (`None` where the truth is zero on the grid).
+pub fn ndf_pair_error(
+    truth: &crate::ndf::TabulatedNdf,
+    result: &crate::ndf::TabulatedNdf,
+) -> Option<f64> {
+    let lim = truth.lambda_rad.max(result.lambda_rad);
+    let (mut num, mut den) = (0.0f64, 0.0f64);
+    for k in 0..NDF_GRID {
+        let theta = lim * k as f32 / (NDF_GRID - 1) as f32;
+        let (a, b) = (truth.eval(theta) as f64, result.eval(theta) as f64);
+        let end = if k == 0 || k == NDF_GRID - 1 {
+            0.5
+        } else {
+            1.0
+        };
+        let w = end * (theta as f64).sin();
+        num += w * (a - b).powi(2);
+        den += w * a * a;
+    }
+    (den > 0.0).then(|| (num / den).sqrt())
 }
 
 /// `n` object poses for evaluation: uniformly random rotations (from `seed`) about

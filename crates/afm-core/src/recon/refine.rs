@@ -223,7 +223,7 @@ pub fn refine_point_pooled(
         return None;
     }
     // The data's own equations, before the prior and the ridge, to compare fits by.
-    let data = eq.clone();
+    let data = (parametric_tolerance > 0.0).then(|| eq.clone());
     // The smoothness prior: rows on the second differences of Dbar, which are the first
     // differences of u (`Dbar_{k-1} - 2 Dbar_k + Dbar_{k+1} = u_{k-1} - u_k`), weighted
     // relative to the mean diagonal of the u-block of the data's normal equations.
@@ -259,7 +259,7 @@ pub fn refine_point_pooled(
         rho_s_lum: rho.unwrap_or(0.0),
         parametric: false,
     };
-    if parametric_tolerance > 0.0 && tabulated.ndf.is_some() {
+    if let Some(data) = data.filter(|_| tabulated.ndf.is_some()) {
         let own = squared_residual(&data, btb, &x);
         if let Some((res, fit)) = best_parametric(&data, btb, lambda_rad) {
             // A fit within 0.5% RMS of the data is as good as exact: the integrals'
