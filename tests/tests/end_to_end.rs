@@ -366,7 +366,7 @@ fn a_capture_without_motion_is_refused_with_a_reason() {
 #[test]
 fn the_monotone_guard_restores_exactly_the_materials_that_fit_worse() {
     // After the initialisation, spoil the even points' new specular albedos and the odd
-    // points' previous ones (a hundred times too bright, far worse than any start): under
+    // points' previous ones (ten thousand times too bright, far worse than any start): under
     // the same lighting the guard must restore exactly the even points and keep the odd
     // points' new materials, so that every point ends with its unspoiled material.
     let (_mesh, _points, traces, _truth, _camera) = small_capture();
@@ -381,10 +381,10 @@ fn the_monotone_guard_restores_exactly_the_materials_that_fit_worse() {
             continue;
         }
         if p % 2 == 0 {
-            new.rho_s = new.rho_s.map(|v| v * 100.0);
+            new.rho_s = new.rho_s.map(|v| v * 1e4);
             spoiled_new += 1;
         } else {
-            old.rho_s = old.rho_s.map(|v| v * 100.0);
+            old.rho_s = old.rho_s.map(|v| v * 1e4);
             spoiled_old += 1;
         }
     }

@@ -1288,7 +1288,9 @@ fn a_closed_stdout_ends_the_command_quietly_not_in_a_panic() {
 fn reconstruct_holds_a_given_lighting_and_records_it() {
     // A capture under the procedural studio, reconstructed with that studio given: the
     // result's lighting must be the given one as it came (not normalised or white
-    // balanced), its parameters must say so, and a resume without the lighting is refused.
+    // balanced) times `--lighting-scale`, its parameters must say so, no lighting solve may
+    // run (not even the initialisation's), and a resume without the lighting, or with it
+    // at another scale, is refused.
     let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("cli-given-lighting");
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
@@ -1321,8 +1323,36 @@ fn reconstruct_holds_a_given_lighting_and_records_it() {
         "--iterations",
         "1",
     ];
+    // A factor that is not a positive number, or one with no lighting to scale, is refused
+    // before anything is read.
+    for bad in ["0", "-2", "NaN", "inf"] {
+        let flag = format!("--lighting-scale={bad}");
+        let mut args = base.to_vec();
+        args.extend_from_slice(&["--lighting", "studio", &flag]);
+        let err = fails(&args);
+        assert!(err.contains("--lighting-scale"), "{bad}: {err}");
+    }
     let mut args = base.to_vec();
-    args.extend_from_slice(&["--lighting", "studio", "--lighting-n", "16"]);
+    args.extend_from_slice(&["--lighting-scale", "3"]);
+    let err = fails(&args);
+    assert!(err.contains("--lighting"), "{err}");
+    // So is a widening of the first NDFs that is not a positive factor.
+    let bad_params = dir.join("bad-params.json");
+    std::fs::write(&bad_params, r#"{"init_lighting_widening": -1}"#).unwrap();
+    let mut args = base.to_vec();
+    args.extend_from_slice(&["--params", s(&bad_params)]);
+    let err = fails(&args);
+    assert!(err.contains("init_lighting_widening"), "{err}");
+    // The probe given at the capture's scale (the synthesis multiplied it by 3).
+    let mut args = base.to_vec();
+    args.extend_from_slice(&[
+        "--lighting",
+        "studio",
+        "--lighting-n",
+        "16",
+        "--lighting-scale",
+        "3",
+    ]);
     let stderr = ok(&args);
     let result = read_json(&out.join("result.json"));
     assert_eq!(result["params"]["lighting_given"], true, "{stderr}");
@@ -1344,20 +1374,21 @@ fn reconstruct_holds_a_given_lighting_and_records_it() {
             .as_array()
             .unwrap()
             .iter()
-            .skip(1)
             .all(|h| h["lighting_levels"]
                 .as_array()
                 .is_some_and(|l| l.is_empty())),
         "a lighting solve ran: {history}"
     );
-    // The written lighting is the procedural studio at scale 1 (the capture's 3 is for
-    // the albedos to absorb), as the result stores it (at `lighting_max_n`) and up to
-    // the EXR's half floats.
+    // The written lighting is the procedural studio times the given 3, as the result
+    // stores it (at `lighting_max_n`) and up to the EXR's half floats.
     let written = afm_core::io::read_envmap_equirect(&out.join("lighting.exr")).unwrap();
     let studio = afm_core::envmap::Procedural::Studio
         .to_cubemap(16)
         .resampled(afm_core::recon::Params::default().lighting_max_n);
-    let (w, h, want) = studio.to_equirect(512);
+    let (w, h, mut want) = studio.to_equirect(512);
+    for v in &mut want {
+        *v *= 3.0;
+    }
     assert_eq!((written.width as usize, written.height as usize), (w, h));
     let (num, den) = written
         .data
@@ -1382,6 +1413,11 @@ fn reconstruct_holds_a_given_lighting_and_records_it() {
     let err = fails(&resume);
     assert!(err.contains("checkpoint"), "{err}");
     resume.extend_from_slice(&["--lighting", "sky", "--lighting-n", "16"]);
+    let err = fails(&resume);
+    assert!(err.contains("another lighting"), "{err}");
+    // The same probe at another scale is another lighting too.
+    let mut resume = base.to_vec();
+    resume.extend_from_slice(&["--resume", "--lighting", "studio", "--lighting-n", "16"]);
     let err = fails(&resume);
     assert!(err.contains("another lighting"), "{err}");
 }

@@ -215,6 +215,14 @@ impl TabulatedNdf {
         TabulatedNdf::from_fn(lambda_rad, |t| self.eval(t))
     }
 
+    /// This NDF with its angles stretched by `factor` (`D'(theta) ~ D(theta / factor)` on a
+    /// footprint `factor` times wider, clamped to the hemisphere) and renormalised: a lobe
+    /// about `factor` times as wide, of the same shape.
+    pub fn widened(&self, factor: f32) -> TabulatedNdf {
+        let factor = factor.max(1e-3);
+        TabulatedNdf::from_fn(self.lambda_rad * factor, |t| self.eval(t / factor))
+    }
+
     /// Standard deviation (rad) of `theta_h` under the projected distribution
     /// `D cos sin` (the `sigma` of the paper's `w_d = 1 / sigma`).
     pub fn std_dev_rad(&self) -> f32 {
@@ -384,6 +392,26 @@ mod tests {
             assert!((brute - 1.0).abs() < 2e-3, "{ndf:?}: {brute}");
             assert!((ndf.projected_integral() - 1.0).abs() < 1e-4);
             assert!(ndf.samples.iter().all(|d| d.is_finite() && *d >= 0.0));
+        }
+    }
+
+    #[test]
+    fn a_widened_gaussian_is_the_gaussian_of_the_wider_sigma() {
+        // exp(-t^2 / 2 s^2) stretched by k is exp(-t^2 / 2 (k s)^2): after normalisation the
+        // two tables must agree, up to their tabulation.
+        for (sigma, k) in [(0.04f32, 2.0f32), (0.06, 1.5)] {
+            let wide = TabulatedNdf::gaussian(sigma).widened(k);
+            let want = TabulatedNdf::gaussian(sigma * k);
+            assert!((brute_projected_integral(&wide) - 1.0).abs() < 3e-3);
+            let peak = want.eval(0.0);
+            for i in 0..40 {
+                let t = i as f32 * 0.1 * sigma * k;
+                let (a, b) = (wide.eval(t), want.eval(t));
+                assert!(
+                    (a - b).abs() < 0.02 * peak,
+                    "sigma {sigma} x {k} at {t}: {a} against {b}"
+                );
+            }
         }
     }
 

@@ -54,6 +54,11 @@ pub struct ReconstructArgs {
     /// Cube-map size the given `--lighting` is resampled to.
     #[arg(long, default_value_t = 64)]
     pub lighting_n: usize,
+    /// Factor the given `--lighting` is multiplied by, to bring a probe shot at another
+    /// exposure into the capture's units (a probe shot two stops darker than the frames
+    /// needs 4). The albedos come out in the scaled probe's units.
+    #[arg(long, default_value_t = 1.0)]
+    pub lighting_scale: f32,
 }
 
 /// indicatif behind the core's `Progress` trait.
@@ -156,9 +161,18 @@ pub const GIVEN_LIGHTING_ANALYTIC_LOBES: f32 = 0.3;
 pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
     let mut stages = Stages::default();
     stages.start("preprocessing");
+    if !(a.lighting_scale.is_finite() && a.lighting_scale > 0.0) {
+        bail!(
+            "--lighting-scale {}: the factor must be finite and positive",
+            a.lighting_scale
+        );
+    }
+    if a.lighting.is_none() && a.lighting_scale != 1.0 {
+        bail!("--lighting-scale scales the lighting given with --lighting, and none was given");
+    }
     let given = match &a.lighting {
         Some(spec) => Some(
-            super::load_env(spec, a.lighting_n, 1.0)
+            super::load_env(spec, a.lighting_n, a.lighting_scale)
                 .with_context(|| format!("--lighting {spec}"))?
                 .1,
         ),
@@ -253,9 +267,10 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
                 });
             if !same {
                 bail!(
-                    "{}: the checkpoint was made with another lighting than --lighting {spec} at --lighting-n {}; remove it or run without --resume",
+                    "{}: the checkpoint was made with another lighting than --lighting {spec} at --lighting-n {} and --lighting-scale {}; remove it or run without --resume",
                     cpath.display(),
-                    a.lighting_n
+                    a.lighting_n,
+                    a.lighting_scale
                 );
             }
         }
@@ -273,10 +288,10 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
         ck.params = params.clone();
         ck
     } else {
-        let mut ck = solver.initialise()?;
-        if let Some(env) = &given {
-            solver.use_given_lighting(&mut ck, env);
-        }
+        let mut ck = match &given {
+            Some(env) => solver.initialise_under(env)?,
+            None => solver.initialise()?,
+        };
         ck.seconds.preprocessing = preprocessing_s;
         save_checkpoint(&cpath, &ck)?;
         ck

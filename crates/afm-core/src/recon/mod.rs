@@ -85,6 +85,15 @@ pub struct Params {
     /// the later estimates widen (measured in ARCHITECTURE.md; it was 1.2).
     #[serde(default = "default_footprint_scale")]
     pub footprint_scale: f32,
+    /// The initialisation's lighting solve sees the first NDFs widened by this factor
+    /// ([`TabulatedNdf::widened`]; not in the paper; 1 leaves them). Those NDFs come out
+    /// narrow (see `footprint_scale`), and a lighting solved under lobes too narrow takes
+    /// the traces' blur into itself; the alternation then settles in a state of the same
+    /// objective that relights worse. The points keep their own NDFs; the bandwidth halt
+    /// sees the wider lobes too, so the first lighting stops a level coarser. Default 2
+    /// (measured in ARCHITECTURE.md: the 128x128 capture 23.4% to 21.0%).
+    #[serde(default = "default_one")]
+    pub init_lighting_widening: f32,
     /// Measure the initial NDF's footprint (§4.4's 95% angle, times `footprint_scale`) as in
     /// [`Params::bandwidth_from_core`]: the smaller of the 95%-energy angle and the
     /// Beckmann-equivalent 95% angle of the NDF's core (not in the paper). The first NDF is
@@ -374,6 +383,11 @@ fn default_footprint_scale() -> f32 {
     3.0
 }
 
+/// `init_lighting_widening` of checkpoints made before the key.
+fn default_one() -> f32 {
+    1.0
+}
+
 fn default_densify_refine_ratio() -> f32 {
     1.5
 }
@@ -391,6 +405,7 @@ impl Default for Params {
             tau_r_decay: 0.9,
             footprint_energy: 0.95,
             footprint_scale: default_footprint_scale(),
+            init_lighting_widening: 2.0,
             footprint_from_core: false,
             bandwidth_energy: 0.95,
             lighting_max_n: 128,
@@ -618,6 +633,12 @@ pub fn input_signature(traces: &TraceSet) -> String {
 
 /// Checks that a capture can be solved at all; the error says why not.
 pub fn check_solvable(traces: &TraceSet, params: &Params) -> crate::Result<()> {
+    let w = params.init_lighting_widening;
+    if !(w.is_finite() && w > 0.0) {
+        return Err(crate::Error::invalid(format!(
+            "the parameter init_lighting_widening is {w}; it must be a finite positive factor (1 leaves the first NDFs as they are)"
+        )));
+    }
     let nf = traces.n_frames();
     if nf < 8 {
         return Err(crate::Error::invalid(format!(
@@ -748,11 +769,27 @@ impl<'a> Solver<'a> {
         self.initialise_with(None)
     }
 
+    /// The initialisation (§4.4) under a given lighting ([`Params::lighting_given`]): the
+    /// first NDFs and relative albedos as [`Solver::initialise`] finds them, then the given
+    /// lighting in place of the first lighting solve, which is not run, and every albedo
+    /// refitted under it ([`Solver::use_given_lighting`]).
+    pub fn initialise_under(&self, env: &CubeMap) -> crate::Result<Checkpoint> {
+        self.initialise_inner(None, Some(env))
+    }
+
     /// [`Solver::initialise`] with the Lambertian start's diffuse part given (`Some`: the
     /// oracle's experiment with the truth's) instead of fitted.
     pub fn initialise_with(
         &self,
         given_diffuse: Option<init::DiffuseFit>,
+    ) -> crate::Result<Checkpoint> {
+        self.initialise_inner(given_diffuse, None)
+    }
+
+    fn initialise_inner(
+        &self,
+        given_diffuse: Option<init::DiffuseFit>,
+        given_lighting: Option<&CubeMap>,
     ) -> crate::Result<Checkpoint> {
         check_solvable(self.traces, &self.params)?;
         let t0 = Instant::now();
@@ -933,9 +970,34 @@ impl<'a> Solver<'a> {
                 }
             }
         }
+        if let Some(env) = given_lighting {
+            let t1 = Instant::now();
+            self.use_given_lighting(&mut ck, env);
+            let objective = self.objective(&ck);
+            ck.seconds.albedo += t1.elapsed().as_secs_f64();
+            ck.history.push(IterationStats {
+                iteration: 0,
+                objective,
+                ..Default::default()
+            });
+            self.progress.message(&format!(
+                "initialisation: objective {objective:.4} (under the given lighting, no lighting solve)"
+            ));
+            return Ok(ck);
+        }
         let t1 = Instant::now();
-        let (env, levels) =
-            self.solve_lighting(&ck, &e0, diffuse_scale.is_some().then_some(&e0), 0)?;
+        let widening = self.params.init_lighting_widening;
+        let (env, levels) = if widening != 1.0 {
+            let mut wide = ck.clone();
+            for ps in &mut wide.points {
+                let ndf = ps.ndf().widened(widening);
+                ps.ndf = ndf.samples;
+                ps.lambda_rad = ndf.lambda_rad;
+            }
+            self.solve_lighting(&wide, &e0, diffuse_scale.is_some().then_some(&e0), 0)?
+        } else {
+            self.solve_lighting(&ck, &e0, diffuse_scale.is_some().then_some(&e0), 0)?
+        };
         // Eq. 17: the diffuse reflection baked into the lighting (where rho_d = 0 so far).
         let (env, rho_correction) = if diffuse_scale.is_some() {
             (env, Vec3::ZERO)
@@ -2296,8 +2358,18 @@ impl<'a> Solver<'a> {
         }
         let seen = ck.points.iter().filter(|ps| ps.seen).count();
         if count as f64 > ENERGY_MAX_FAILING * seen as f64 {
+            // The albedos scale with the inverse of the lighting: the factor that brings
+            // all but ENERGY_MAX_FAILING of the points to at most 1.
+            let reflectances: Vec<f32> = ck
+                .points
+                .iter()
+                .filter(|ps| ps.seen)
+                .map(reflectance)
+                .collect();
+            let factor = percentile(reflectances, 1.0 - ENERGY_MAX_FAILING as f32);
             self.progress.message(&format!(
-                "energy conservation: {count} of {seen} points reflect more than they receive: the given lighting is not in the camera's units (scale it to them); nothing changed"
+                "energy conservation: {count} of {seen} points reflect more than they receive: the given lighting is not in the camera's units (scaled by at least {factor:.3} it would let {:.0}% of the points conserve energy); nothing changed",
+                100.0 * (1.0 - ENERGY_MAX_FAILING)
             ));
             return 0;
         }

@@ -557,6 +557,15 @@ pub fn run(
             "truth at that level: lighting error",
             lighting_error(truth_lighting, &coarse).unwrap_or(f64::NAN),
         );
+        let mut ck = truth_ck.clone();
+        ck.lighting_n = coarse.n;
+        ck.lighting = coarse.data.iter().map(|v| v.to_array()).collect();
+        row(
+            &mut rows,
+            e,
+            "truth at that level: objective",
+            solver.objective(&ck),
+        );
     }
     if on("alternate") {
         // 5. The whole alternation started from the truth: a stable fixed point keeps it,
