@@ -722,7 +722,7 @@ fn analytic_lobes_mend_staircases_the_trace_does_not_prefer() {
     }
     assert!(spoiled > 100, "{spoiled}");
     let before = ck.points.clone();
-    let (changed, _) = solver.analytic_lobes(&mut ck, 0, true);
+    let (changed, _) = solver.analytic_lobes(&mut ck, 0, true, None);
     let error = |ndf: &afm_core::ndf::TabulatedNdf| -> f64 {
         afm_core::eval::ndf_pair_error(&true_ndf, ndf).expect("a true lobe")
     };

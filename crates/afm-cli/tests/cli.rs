@@ -325,6 +325,10 @@ fn eval_of_the_truth_is_exact_and_of_an_altered_result_is_not() {
         r["specular_albedo"]["error"].as_f64().unwrap() < 1e-4,
         "{r}"
     );
+    // The capture's points are a UV atlas, so the errors by area are reported too.
+    for key in ["diffuse_albedo_by_area", "specular_albedo_by_area"] {
+        assert!(r[key]["error"].as_f64().unwrap() < 1e-4, "{key}: {r}");
+    }
     assert!(r["ndf"].as_f64().unwrap() < 1e-4, "{r}");
     assert!(r["lighting"].as_f64().unwrap() < 1e-4, "{r}");
 
@@ -370,6 +374,14 @@ fn eval_of_the_truth_is_exact_and_of_an_altered_result_is_not() {
     assert!(r["diffuse_albedo"]["error"].as_f64().unwrap() > 0.1, "{r}");
     assert!(
         r["specular_albedo"]["error"].as_f64().unwrap() < 1e-4,
+        "{r}"
+    );
+    assert!(
+        r["diffuse_albedo_by_area"]["error"].as_f64().unwrap() > 0.1,
+        "{r}"
+    );
+    assert!(
+        r["specular_albedo_by_area"]["error"].as_f64().unwrap() < 1e-4,
         "{r}"
     );
 

@@ -35,16 +35,27 @@ pub struct AlignedError {
 /// when there is nothing to compare or the truth is zero everywhere (no relative error).
 /// A channel where the result is zero everywhere gets scale 0.
 pub fn aligned_error(pairs: impl Iterator<Item = (Vec3, Vec3)> + Clone) -> Option<AlignedError> {
+    aligned_error_weighted(pairs.map(|(t, r)| (t, r, 1.0)))
+}
+
+/// [`aligned_error`] with a non-negative weight per sample (e.g. the surface area a texel
+/// stands for): `sqrt(sum w |t - s r|^2 / sum w |t|^2)`, the scales fitted under the same
+/// weights. Samples of weight zero (or not finite) are left out of `count`.
+pub fn aligned_error_weighted(
+    samples: impl Iterator<Item = (Vec3, Vec3, f32)> + Clone,
+) -> Option<AlignedError> {
+    let samples = samples.filter(|(_, _, w)| w.is_finite() && *w > 0.0);
     let mut tr = [0.0f64; 3];
     let mut rr = [0.0f64; 3];
     let mut tt = [0.0f64; 3];
     let mut count = 0;
-    for (t, r) in pairs.clone() {
+    for (t, r, w) in samples.clone() {
+        let w = w as f64;
         for c in 0..3 {
             let (t, r) = (t[c] as f64, r[c] as f64);
-            tr[c] += t * r;
-            rr[c] += r * r;
-            tt[c] += t * t;
+            tr[c] += w * t * r;
+            rr[c] += w * r * r;
+            tt[c] += w * t * t;
         }
         count += 1;
     }
@@ -54,9 +65,9 @@ pub fn aligned_error(pairs: impl Iterator<Item = (Vec3, Vec3)> + Clone) -> Optio
     }
     let scale: [f64; 3] = std::array::from_fn(|c| if rr[c] > 0.0 { tr[c] / rr[c] } else { 0.0 });
     let mut diff = 0.0f64;
-    for (t, r) in pairs {
+    for (t, r, w) in samples {
         for c in 0..3 {
-            diff += (t[c] as f64 - scale[c] * r[c] as f64).powi(2);
+            diff += w as f64 * (t[c] as f64 - scale[c] * r[c] as f64).powi(2);
         }
     }
     Some(AlignedError {
@@ -118,17 +129,44 @@ pub fn albedo_error(
     result: &MaterialMaps,
     which: Albedo,
 ) -> Result<Option<AlignedError>> {
+    albedo_error_weighted(truth, result, which, None)
+}
+
+/// [`albedo_error`] with each point weighted by `weights` (one per map entry, e.g.
+/// [`crate::points::SurfacePoints::uv_texel_areas`] for the error over the surface rather
+/// than over the atlas's texels); `None` weighs every point alike.
+pub fn albedo_error_weighted(
+    truth: &MaterialMaps,
+    result: &MaterialMaps,
+    which: Albedo,
+    weights: Option<&[f32]>,
+) -> Result<Option<AlignedError>> {
     check_layouts(truth, result)?;
+    if let Some(w) = weights {
+        if w.len() != truth.len() {
+            return Err(Error::invalid(format!(
+                "{} weights for {} map entries",
+                w.len(),
+                truth.len()
+            )));
+        }
+    }
     let pick = |m: &MaterialMaps, t: usize| {
         Vec3::from_array(match which {
             Albedo::Diffuse => m.diffuse_albedo[t],
             Albedo::Specular => m.specular_albedo[t],
         })
     };
-    let pairs = (0..truth.len())
+    let samples = (0..truth.len())
         .filter(|&t| truth.valid[t] && result.valid[t])
-        .map(|t| (pick(truth, t), pick(result, t)));
-    Ok(aligned_error(pairs))
+        .map(|t| {
+            (
+                pick(truth, t),
+                pick(result, t),
+                weights.map_or(1.0, |w| w[t]),
+            )
+        });
+    Ok(aligned_error_weighted(samples))
 }
 
 /// The part of a result [`with_truth_at`] replaces.
@@ -306,6 +344,44 @@ mod tests {
         let e2 = aligned_error(t.iter().copied().zip(r2.iter().copied())).unwrap();
         assert!(e2.error > 0.1, "{e2:?}");
         assert!(aligned_error(std::iter::empty()).is_none());
+    }
+
+    #[test]
+    fn a_weight_counts_as_that_many_copies_of_a_sample() {
+        let t = [
+            Vec3::new(1.0, 2.0, 3.0),
+            Vec3::new(0.5, 0.1, 2.0),
+            Vec3::new(4.0, 1.0, 1.0),
+        ];
+        let r = [
+            Vec3::new(1.1, 1.8, 3.3),
+            Vec3::new(0.4, 0.3, 2.2),
+            Vec3::new(3.0, 1.5, 0.7),
+        ];
+        // Weights 1, 3, 0 against the samples listed 1, 3 and 0 times.
+        let weighted = aligned_error_weighted(
+            t.iter()
+                .zip(&r)
+                .zip([1.0, 3.0, 0.0])
+                .map(|((a, b), w)| (*a, *b, w)),
+        )
+        .unwrap();
+        let copies: Vec<(Vec3, Vec3)> =
+            vec![(t[0], r[0]), (t[1], r[1]), (t[1], r[1]), (t[1], r[1])];
+        let listed = aligned_error(copies.into_iter()).unwrap();
+        assert!(
+            (weighted.error - listed.error).abs() < 1e-12,
+            "{weighted:?} vs {listed:?}"
+        );
+        for c in 0..3 {
+            assert!((weighted.scale[c] - listed.scale[c]).abs() < 1e-12);
+        }
+        // A weight of zero leaves its sample out entirely.
+        assert_eq!(weighted.count, 2);
+        let unit = aligned_error_weighted(t.iter().zip(&r).map(|(a, b)| (*a, *b, 1.0))).unwrap();
+        let plain = aligned_error(t.iter().zip(&r).map(|(a, b)| (*a, *b))).unwrap();
+        assert_eq!(unit.error, plain.error);
+        assert!(aligned_error_weighted([(t[0], r[0], 0.0)].into_iter()).is_none());
     }
 
     #[test]

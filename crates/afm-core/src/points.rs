@@ -63,85 +63,8 @@ impl SurfacePoints {
     /// Position and normal are interpolated from the vertices, the normal renormalised.
     /// Texels on no triangle are absent.
     pub fn uv_atlas(mesh: &Mesh, width: u32, height: u32) -> Result<SurfacePoints> {
-        let Some(uvs) = &mesh.uvs else {
-            return Err(Error::invalid(
-                "the mesh has no texture coordinates, so it has no UV atlas; \
-                 use `--points vertices` (one point per vertex) instead",
-            ));
-        };
-        if width == 0 || height == 0 {
-            return Err(Error::invalid(format!(
-                "UV atlas size {width} x {height} must be at least 1 x 1"
-            )));
-        }
-        let (w, h) = (width as usize, height as usize);
-        // Texel space: x = u * width, y = (1 - v) * height, texel centres at (i + 0.5, j + 0.5).
-        let to_texel = |t: Vec2| Vec2::new(t.x * width as f32, (1.0 - t.y) * height as f32);
-        let tris: Vec<[Vec2; 3]> = mesh
-            .indices
-            .iter()
-            .map(|t| t.map(|i| to_texel(uvs[i as usize])))
-            .collect();
-        // Bands of rows in parallel: each band scans every triangle's bounding box, which is
-        // cheap next to the per-texel work and keeps "first triangle wins" deterministic.
-        const BAND: usize = 16;
-        let mut claims: Vec<Option<Claim>> = vec![None; w * h];
-        claims
-            .par_chunks_mut(BAND * w)
-            .enumerate()
-            .for_each(|(band, out)| {
-                let j0 = band * BAND;
-                let j1 = (j0 + BAND).min(h);
-                // Pass 1: texel centres inside a triangle.
-                for (t, tri) in tris.iter().enumerate() {
-                    let Some((i_lo, i_hi, j_lo, j_hi)) = texel_range(tri, 0.0, w, j0, j1) else {
-                        continue;
-                    };
-                    for j in j_lo..j_hi {
-                        for i in i_lo..i_hi {
-                            let slot = &mut out[(j - j0) * w + i];
-                            if slot.is_some() {
-                                continue;
-                            }
-                            let c = Vec2::new(i as f32 + 0.5, j as f32 + 0.5);
-                            if let Some(b) = barycentric_inside(tri, c) {
-                                *slot = Some(Claim {
-                                    triangle: t as u32,
-                                    bary: b,
-                                    dist: 0.0,
-                                });
-                            }
-                        }
-                    }
-                }
-                // Pass 2: uncovered texels within half a texel of a triangle, nearest wins.
-                let covered: Vec<bool> = out.iter().map(Option::is_some).collect();
-                for (t, tri) in tris.iter().enumerate() {
-                    let Some((i_lo, i_hi, j_lo, j_hi)) = texel_range(tri, 0.5, w, j0, j1) else {
-                        continue;
-                    };
-                    for j in j_lo..j_hi {
-                        for i in i_lo..i_hi {
-                            let k = (j - j0) * w + i;
-                            if covered[k] {
-                                continue;
-                            }
-                            let c = Vec2::new(i as f32 + 0.5, j as f32 + 0.5);
-                            let Some((b, d)) = nearest_on_triangle(tri, c) else {
-                                continue;
-                            };
-                            if d <= 0.5 && out[k].is_none_or(|o| d < o.dist) {
-                                out[k] = Some(Claim {
-                                    triangle: t as u32,
-                                    bary: b,
-                                    dist: d,
-                                });
-                            }
-                        }
-                    }
-                }
-            });
-
+        let claims = atlas_claims(mesh, width, height)?;
+        let w = width as usize;
         let mut pts = SurfacePoints {
             layout: PointLayout::Uv { width, height },
             position_object: Vec::new(),
@@ -173,6 +96,34 @@ impl SurfacePoints {
             pts.map_index.push(k as u32);
         }
         Ok(pts)
+    }
+
+    /// The object-space surface area each texel of the `width x height` UV atlas of
+    /// [`Self::uv_atlas`] stands for, in map order (`j * width + i`; zero for texels on no
+    /// triangle): the area of its claiming triangle per unit of that triangle's area in
+    /// texels. An atlas samples the surface unevenly (a sphere's UV atlas crowds its
+    /// poles), so an error summed over texels weighs some of the surface more than the
+    /// rest; weighting by these areas gives the error over the surface itself.
+    pub fn uv_texel_areas(mesh: &Mesh, width: u32, height: u32) -> Result<Vec<f32>> {
+        let claims = atlas_claims(mesh, width, height)?;
+        let uvs = mesh.uvs.as_ref().expect("atlas_claims checked the UVs");
+        let to_texel = |t: Vec2| Vec2::new(t.x * width as f32, (1.0 - t.y) * height as f32);
+        Ok(claims
+            .iter()
+            .map(|claim| {
+                let Some(c) = claim else { return 0.0 };
+                let [a, b, cc] = mesh.indices[c.triangle as usize].map(|i| i as usize);
+                let p = &mesh.positions;
+                let surface = 0.5 * (p[b] - p[a]).cross(p[cc] - p[a]).length();
+                let (ta, tb, tc) = (to_texel(uvs[a]), to_texel(uvs[b]), to_texel(uvs[cc]));
+                let texels = 0.5 * (tb - ta).perp_dot(tc - ta).abs();
+                if texels > 0.0 && surface.is_finite() {
+                    surface / texels
+                } else {
+                    0.0
+                }
+            })
+            .collect())
     }
 
     /// One point per mesh vertex, in vertex order (spec `points.kind = "vertices"`).
@@ -208,6 +159,91 @@ impl SurfacePoints {
             map_index: idx.iter().map(|&i| self.map_index[i]).collect(),
         }
     }
+}
+
+/// Which triangle claims each texel of a `width x height` UV atlas, at which barycentrics
+/// (see [`SurfacePoints::uv_atlas`]), in map order.
+fn atlas_claims(mesh: &Mesh, width: u32, height: u32) -> Result<Vec<Option<Claim>>> {
+    let Some(uvs) = &mesh.uvs else {
+        return Err(Error::invalid(
+            "the mesh has no texture coordinates, so it has no UV atlas; \
+                 use `--points vertices` (one point per vertex) instead",
+        ));
+    };
+    if width == 0 || height == 0 {
+        return Err(Error::invalid(format!(
+            "UV atlas size {width} x {height} must be at least 1 x 1"
+        )));
+    }
+    let (w, h) = (width as usize, height as usize);
+    // Texel space: x = u * width, y = (1 - v) * height, texel centres at (i + 0.5, j + 0.5).
+    let to_texel = |t: Vec2| Vec2::new(t.x * width as f32, (1.0 - t.y) * height as f32);
+    let tris: Vec<[Vec2; 3]> = mesh
+        .indices
+        .iter()
+        .map(|t| t.map(|i| to_texel(uvs[i as usize])))
+        .collect();
+    // Bands of rows in parallel: each band scans every triangle's bounding box, which is
+    // cheap next to the per-texel work and keeps "first triangle wins" deterministic.
+    const BAND: usize = 16;
+    let mut claims: Vec<Option<Claim>> = vec![None; w * h];
+    claims
+        .par_chunks_mut(BAND * w)
+        .enumerate()
+        .for_each(|(band, out)| {
+            let j0 = band * BAND;
+            let j1 = (j0 + BAND).min(h);
+            // Pass 1: texel centres inside a triangle.
+            for (t, tri) in tris.iter().enumerate() {
+                let Some((i_lo, i_hi, j_lo, j_hi)) = texel_range(tri, 0.0, w, j0, j1) else {
+                    continue;
+                };
+                for j in j_lo..j_hi {
+                    for i in i_lo..i_hi {
+                        let slot = &mut out[(j - j0) * w + i];
+                        if slot.is_some() {
+                            continue;
+                        }
+                        let c = Vec2::new(i as f32 + 0.5, j as f32 + 0.5);
+                        if let Some(b) = barycentric_inside(tri, c) {
+                            *slot = Some(Claim {
+                                triangle: t as u32,
+                                bary: b,
+                                dist: 0.0,
+                            });
+                        }
+                    }
+                }
+            }
+            // Pass 2: uncovered texels within half a texel of a triangle, nearest wins.
+            let covered: Vec<bool> = out.iter().map(Option::is_some).collect();
+            for (t, tri) in tris.iter().enumerate() {
+                let Some((i_lo, i_hi, j_lo, j_hi)) = texel_range(tri, 0.5, w, j0, j1) else {
+                    continue;
+                };
+                for j in j_lo..j_hi {
+                    for i in i_lo..i_hi {
+                        let k = (j - j0) * w + i;
+                        if covered[k] {
+                            continue;
+                        }
+                        let c = Vec2::new(i as f32 + 0.5, j as f32 + 0.5);
+                        let Some((b, d)) = nearest_on_triangle(tri, c) else {
+                            continue;
+                        };
+                        if d <= 0.5 && out[k].is_none_or(|o| d < o.dist) {
+                            out[k] = Some(Claim {
+                                triangle: t as u32,
+                                bary: b,
+                                dist: d,
+                            });
+                        }
+                    }
+                }
+            }
+        });
+
+    Ok(claims)
 }
 
 /// Texel index ranges `[i_lo, i_hi) x [j_lo, j_hi)` whose centres may lie within `margin`
@@ -283,6 +319,43 @@ fn nearest_on_triangle(tri: &[Vec2; 3], p: Vec2) -> Option<(Vec3, f32)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn texel_areas_of_a_sphere_follow_its_latitude_and_sum_to_its_area() {
+        // A latitude-longitude atlas of a sphere of radius r: texel row j (polar angle
+        // theta_j at its centre) stands for r^2 (2 pi / w) (pi / h) sin(theta_j). The
+        // mesh is flat per triangle, so a texel gets the sine at one of its band's two
+        // rings: relatively up to d_theta / tan(theta) off.
+        let r = 1.5;
+        let n_lat = 96;
+        let mesh = Mesh::uv_sphere(r, n_lat, 192);
+        let (w, h) = (64u32, 32u32);
+        let areas = SurfacePoints::uv_texel_areas(&mesh, w, h).unwrap();
+        assert_eq!(areas.len(), (w * h) as usize);
+        let total: f64 = areas.iter().map(|a| *a as f64).sum();
+        let sphere = 4.0 * std::f64::consts::PI * (r as f64).powi(2);
+        assert!(
+            (total / sphere - 1.0).abs() < 0.01,
+            "{total} against {sphere}"
+        );
+        let pi = std::f32::consts::PI;
+        for j in 1..h - 1 {
+            let theta = pi * (j as f32 + 0.5) / h as f32;
+            let expected = r * r * (2.0 * pi / w as f32) * (pi / h as f32) * theta.sin();
+            let tol = 0.01 + (pi / n_lat as f32) / theta.tan().abs();
+            for i in 0..w {
+                let a = areas[(j * w + i) as usize];
+                assert!(
+                    (a / expected - 1.0).abs() < tol,
+                    "texel ({i}, {j}): {a} against {expected}"
+                );
+            }
+        }
+        // A mesh without UVs has no atlas.
+        let mut bare = mesh.clone();
+        bare.uvs = None;
+        assert!(SurfacePoints::uv_texel_areas(&bare, w, h).is_err());
+    }
 
     #[test]
     fn uv_atlas_of_a_sphere_covers_it_and_lies_on_it() {

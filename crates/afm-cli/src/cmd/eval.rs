@@ -5,7 +5,9 @@
 use std::path::{Path, PathBuf};
 
 use afm_core::envmap::Procedural;
-use afm_core::eval::{albedo_error, image_error, ndf_error, novel_poses, Albedo, AlignedError};
+use afm_core::eval::{
+    albedo_error, albedo_error_weighted, image_error, ndf_error, novel_poses, Albedo, AlignedError,
+};
 use afm_core::integral::Lighting;
 use afm_core::render::Shading;
 use anyhow::{bail, Context};
@@ -236,6 +238,34 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         albedo_error(&truth.maps, &result.maps, Albedo::Specular),
         &mut notes,
     );
+    // On a UV atlas, the same errors over the surface: each texel weighted by the area it
+    // stands for (an atlas crowds some of the surface, a sphere's its poles).
+    let areas = match result.maps.layout {
+        afm_core::points::PointLayout::Uv { width, height }
+            if result_model.mesh.uvs.is_some() && truth.maps.layout == result.maps.layout =>
+        {
+            match afm_core::points::SurfacePoints::uv_texel_areas(&result_model.mesh, width, height)
+            {
+                Ok(a) => Some(a),
+                Err(e) => {
+                    notes.push(format!("albedo by area: {e}"));
+                    None
+                }
+            }
+        }
+        _ => None,
+    };
+    let by_area = |which: Albedo, notes: &mut Vec<String>| {
+        areas.as_ref().and_then(|w| {
+            map_err(
+                "albedo by area",
+                albedo_error_weighted(&truth.maps, &result.maps, which, Some(w)),
+                notes,
+            )
+        })
+    };
+    let diffuse_area = by_area(Albedo::Diffuse, &mut notes);
+    let specular_area = by_area(Albedo::Specular, &mut notes);
     let ndf = match ndf_error(&truth.maps, &result.maps) {
         Ok(e) => e,
         Err(e) => {
@@ -302,6 +332,18 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         fmt_err(specular.map(|e| e.error)),
         specular.map(|e| e.count).unwrap_or(0)
     );
+    if areas.is_some() {
+        println!(
+            "{:<28} {:>12}",
+            "diffuse albedo, by area",
+            fmt_err(diffuse_area.map(|e| e.error))
+        );
+        println!(
+            "{:<28} {:>12}",
+            "specular albedo, by area",
+            fmt_err(specular_area.map(|e| e.error))
+        );
+    }
     println!("{:<28} {:>12}", "NDF (mean rel. L2)", fmt_err(ndf));
     println!("{:<28} {:>12}", "lighting", fmt_err(lighting));
     println!("{:<28} {:>12}", "shading", shading.name());
@@ -352,6 +394,8 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         "relight_mean": relit_mean,
         "diffuse_albedo": aligned_json(&diffuse),
         "specular_albedo": aligned_json(&specular),
+        "diffuse_albedo_by_area": aligned_json(&diffuse_area),
+        "specular_albedo_by_area": aligned_json(&specular_area),
         "ndf": ndf,
         "lighting": lighting,
         "attribution": attribution

@@ -2237,19 +2237,24 @@ impl<'a> Solver<'a> {
             .collect();
         let refined = refine.iter().filter(|r| **r).count();
         let (mut ndf_s, mut kept) = (0.0, 0);
+        // `E_s` of the final lighting, made once for the refinements and the analytic
+        // lobes below where either needs it.
+        let t = Instant::now();
+        let sharp = (self.params.refine_sharpened
+            && self.params.refine
+            && specular
+            && (refined > 0 || self.params.analytic_lobes > 0.0))
+            .then(|| self.enhanced_lighting(&ck, self.params.refine_max_n).0);
+        ndf_s += t.elapsed().as_secs_f64();
         if refined > 0 {
             let start = ck.points.clone();
             let t = Instant::now();
-            let sharp = self
-                .params
-                .refine_sharpened
-                .then(|| self.enhanced_lighting(&ck, self.params.refine_max_n).0);
             let refine_cap = match self.params.densify_refine_observations {
                 0 => self.params.refine_observations,
                 c => c,
             };
             self.refine_stage_only(&mut ck, sharp.as_ref(), Some(&refine), refine_cap);
-            ndf_s = t.elapsed().as_secs_f64();
+            ndf_s += t.elapsed().as_secs_f64();
             let t = Instant::now();
             let (r_new, _) = self.albedo_stage_only(&mut ck, Some(&refine), cap, Some(specular));
             // 3. Whichever fits the point's trace better.
@@ -2264,7 +2269,7 @@ impl<'a> Solver<'a> {
             albedo_s += t.elapsed().as_secs_f64();
         }
         let t = Instant::now();
-        let analytic = self.analytic_lobes(&mut ck, cap, specular);
+        let analytic = self.analytic_lobes(&mut ck, cap, specular, sharp.as_ref());
         ndf_s += analytic.1;
         self.lobe_consensus(&mut ck, cap, specular);
         self.conserve_energy(&mut ck, cap, specular);
@@ -2288,25 +2293,38 @@ impl<'a> Solver<'a> {
     /// lobe with its albedos refitted the same way, and otherwise gets its state back as
     /// it came. The monotone table fits whatever its trace carries, a spike or a
     /// staircase included, where a smooth lobe explains it nearly as well. `specular` is
-    /// the object-wide decision already made. Returns how many points changed and the
+    /// the object-wide decision already made. `sharp` is `E_s` of the checkpoint's lighting
+    /// at `refine_max_n` where the caller has made it already (it is made here otherwise,
+    /// when `refine_sharpened` asks for it). Returns how many points changed and the
     /// seconds its lobe fits took.
-    pub fn analytic_lobes(&self, ck: &mut Checkpoint, cap: usize, specular: bool) -> (usize, f64) {
+    pub fn analytic_lobes(
+        &self,
+        ck: &mut Checkpoint,
+        cap: usize,
+        specular: bool,
+        sharp: Option<&CubeMap>,
+    ) -> (usize, f64) {
         let tol = self.params.analytic_lobes as f64;
         if tol <= 0.0 || !specular || !self.params.refine {
             return (0, 0.0);
         }
         let t = Instant::now();
-        let sharp = self
-            .params
-            .refine_sharpened
-            .then(|| self.enhanced_lighting(ck, self.params.refine_max_n).0);
+        let made;
+        let sharp = match sharp {
+            Some(s) => Some(s),
+            None if self.params.refine_sharpened => {
+                made = self.enhanced_lighting(ck, self.params.refine_max_n).0;
+                Some(&made)
+            }
+            None => None,
+        };
         let refine_cap = match self.params.densify_refine_observations {
             0 => self.params.refine_observations,
             c => c,
         };
         let has_lobe = |ps: &PointState| ps.seen && ps.rho_s.iter().any(|v| *v > 0.0);
         let only: Vec<bool> = ck.points.iter().map(has_lobe).collect();
-        let fits = self.refine_fits(ck, sharp.as_ref(), Some(&only), refine_cap, f32::INFINITY);
+        let fits = self.refine_fits(ck, sharp, Some(&only), refine_cap, f32::INFINITY);
         let ndf_s = t.elapsed().as_secs_f64();
         let candidate: Vec<bool> = fits
             .iter()
@@ -2532,7 +2550,7 @@ impl<'a> Solver<'a> {
         if ck.iteration > 0 {
             let specular = Self::specular_decision(&ck);
             let (_, kept) = self.albedo_stage_only(&mut ck, None, 0, specular);
-            let (_, ndf_s) = self.analytic_lobes(&mut ck, 0, kept);
+            let (_, ndf_s) = self.analytic_lobes(&mut ck, 0, kept, None);
             ck.seconds.ndf += ndf_s;
             self.lobe_consensus(&mut ck, 0, kept);
             self.conserve_energy(&mut ck, 0, kept);

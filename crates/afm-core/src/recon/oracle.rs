@@ -486,7 +486,7 @@ pub fn run(
         row(&mut rows, e, "objective", solver.objective(&ck));
         if solver.params.analytic_lobes > 0.0 {
             // The final maps' analytic lobes, as a reconstruction ends with them.
-            let (changed, _) = solver.analytic_lobes(&mut ck, 0, true);
+            let (changed, _) = solver.analytic_lobes(&mut ck, 0, true, None);
             let e = "NDF + refine + albedo + analytic | true lighting";
             row(&mut rows, e, "points changed", changed as f64);
             given_lighting = Some(solver.maps_of(&ck));
