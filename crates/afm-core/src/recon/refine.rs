@@ -625,20 +625,7 @@ mod tests {
         // close to the truth as the table's.
         let truth = TabulatedNdf::ggx(0.12);
         let (light, brdf, obs) = studio_observations(truth);
-        let core = truth.half_max_rad();
-        let fit = |tol: f32| {
-            refine_point_pooled(
-                &obs,
-                &[],
-                &light,
-                truth.lambda_rad,
-                core,
-                &brdf.shadow,
-                0.0,
-                tol,
-            )
-            .unwrap()
-        };
+        let fit = |tol: f32| fit_alone(&obs, &light, &truth, &brdf, tol);
         let (table, analytic) = (fit(0.0), fit(0.05));
         assert!(!table.parametric);
         assert!(analytic.parametric, "no analytic lobe was kept");
@@ -665,17 +652,7 @@ mod tests {
         let mut truth = TabulatedNdf::from_fn(0.31, |t| (2.0 - t / 0.1).clamp(0.0, 1.0));
         truth.normalize();
         let (light, brdf, obs) = studio_observations(truth);
-        let fit = refine_point_pooled(
-            &obs,
-            &[],
-            &light,
-            truth.lambda_rad,
-            truth.half_max_rad(),
-            &brdf.shadow,
-            0.0,
-            0.05,
-        )
-        .unwrap();
+        let fit = fit_alone(&obs, &light, &truth, &brdf, 0.05);
         assert!(!fit.parametric, "an analytic lobe replaced a plateau");
         let err = ndf_error(&fit.ndf.unwrap(), &truth);
         assert!(err < 0.15, "NDF error {err}");
@@ -703,6 +680,29 @@ mod tests {
 
     /// A point (`rho_d` 0.3, `rho_s` 6, NDF `truth`) turning about two axes under the
     /// procedural studio: the refinement's lighting, the BRDF and 240 exact observations.
+    /// One point's refinement with no pooling and no smoothness prior, over the truth's
+    /// support and core, analytic lobes kept within `tol`.
+    fn fit_alone(
+        obs: &[RefineObservation],
+        light: &RefineLighting,
+        truth: &TabulatedNdf,
+        brdf: &Microfacet,
+        tol: f32,
+    ) -> Refined {
+        let core = truth.half_max_rad();
+        refine_point_pooled(
+            obs,
+            &[],
+            light,
+            truth.lambda_rad,
+            core,
+            &brdf.shadow,
+            0.0,
+            tol,
+        )
+        .unwrap()
+    }
+
     fn studio_observations(
         truth: TabulatedNdf,
     ) -> (RefineLighting, Microfacet, Vec<RefineObservation>) {
