@@ -571,6 +571,12 @@ pub struct Checkpoint {
 }
 
 impl Checkpoint {
+    /// Puts `env` in as the lighting, as it is (no normalisation).
+    pub fn put_lighting(&mut self, env: &CubeMap) {
+        self.lighting_n = env.n;
+        self.lighting = env.data.iter().map(|v| v.to_array()).collect();
+    }
+
     /// The last iteration's dominant edges ([`Reconstruction::edges`]); `None` before the
     /// first iteration or where the checkpoint predates the key.
     pub fn edges_map(&self) -> Option<CubeMap> {
@@ -987,17 +993,21 @@ impl<'a> Solver<'a> {
         }
         let t1 = Instant::now();
         let widening = self.params.init_lighting_widening;
-        let (env, levels) = if widening != 1.0 {
-            let mut wide = ck.clone();
-            for ps in &mut wide.points {
+        let wide;
+        let lobes = if widening != 1.0 {
+            let mut w = ck.clone();
+            for ps in &mut w.points {
                 let ndf = ps.ndf().widened(widening);
                 ps.ndf = ndf.samples;
                 ps.lambda_rad = ndf.lambda_rad;
             }
-            self.solve_lighting(&wide, &e0, diffuse_scale.is_some().then_some(&e0), 0)?
+            wide = w;
+            &wide
         } else {
-            self.solve_lighting(&ck, &e0, diffuse_scale.is_some().then_some(&e0), 0)?
+            &ck
         };
+        let (env, levels) =
+            self.solve_lighting(lobes, &e0, diffuse_scale.is_some().then_some(&e0), 0)?;
         // Eq. 17: the diffuse reflection baked into the lighting (where rho_d = 0 so far).
         let (env, rho_correction) = if diffuse_scale.is_some() {
             (env, Vec3::ZERO)
@@ -1049,8 +1059,7 @@ impl<'a> Solver<'a> {
     /// ([`Params::lighting_given`]): as it comes (no normalisation or white balance), and
     /// every albedo refitted under it (§4.2) so that they are in its units.
     pub fn use_given_lighting(&self, ck: &mut Checkpoint, env: &CubeMap) {
-        ck.lighting_n = env.n;
-        ck.lighting = env.data.iter().map(|v| v.to_array()).collect();
+        ck.put_lighting(env);
         self.albedo_stage(ck);
     }
 

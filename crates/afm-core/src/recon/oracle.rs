@@ -544,8 +544,7 @@ pub fn run(
             _levels.last().map(|l| l.n as f64).unwrap_or(0.0),
         );
         let mut ck = truth_ck.clone();
-        ck.lighting_n = env.n;
-        ck.lighting = env.data.iter().map(|v| v.to_array()).collect();
+        ck.put_lighting(&env);
         row(&mut rows, e, "objective", solver.objective(&ck));
         let solved_n = _levels.last().map(|l| l.n).unwrap_or(env.n);
         let coarse = truth_lighting
@@ -558,8 +557,7 @@ pub fn run(
             lighting_error(truth_lighting, &coarse).unwrap_or(f64::NAN),
         );
         let mut ck = truth_ck.clone();
-        ck.lighting_n = coarse.n;
-        ck.lighting = coarse.data.iter().map(|v| v.to_array()).collect();
+        ck.put_lighting(&coarse);
         row(
             &mut rows,
             e,
