@@ -5,7 +5,8 @@
 # Usage: scripts/spheres.sh OUT_DIR [ENV] [POINTS] [FRAMES] [PX]
 # (release build; ENV defaults to the procedural studio, relit under afm eval's defaults;
 # CASES="0 5 9" runs a subset of the twenty; SHADING=samples renders the captures shading every
-# pixel sample instead of each surface point with the radiance interpolated, tens of times slower)
+# pixel sample instead of each surface point with the radiance interpolated, tens of times slower;
+# PARAMS=FILE passes a JSON file of parameter overrides to afm reconstruct --params)
 set -euo pipefail
 out=${1:?usage: scripts/spheres.sh OUT_DIR [ENV] [POINTS] [FRAMES] [PX]}
 env=${2:-studio}
@@ -31,7 +32,8 @@ for i in $pick; do
     --width "$px" --height "$px" --points "${pts}x${pts}" --backend cpu --material homogeneous \
     --ndf "$fam" --roughness "$rough" --rho-d "$rd,$rd,$rd" --rho-s "$rs,$rs,$rs" --env "$env" --env-n 64 \
     --shading "${SHADING:-points}" >"$d.synth.log" 2>&1
-  "$afm" reconstruct "$d/capture" --out "$d/result" --points "${pts}x${pts}" --iterations 4 >"$d.recon.log" 2>&1
+  "$afm" reconstruct "$d/capture" --out "$d/result" --points "${pts}x${pts}" --iterations 4 \
+    ${PARAMS:+--params "$PARAMS"} >"$d.recon.log" 2>&1
   "$afm" eval "$d/result" --truth "$d/capture/truth" --env-n 64 --backend cpu --out "$d/report.json" >"$d.eval.txt" 2>&1
   read -r relit dif spec ndf < <(python3 -c "
 import json,sys; r=json.load(open('$d/report.json'))
