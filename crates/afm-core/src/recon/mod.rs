@@ -167,8 +167,8 @@ pub struct Params {
     /// The refinement's lobes integrate the enhanced lighting `E_s` of §4.1 (the lighting
     /// with its edges restored by the shock filter) rather than the current estimate.
     /// Off (lobes under the current lighting, which eq. 5 scores) was measured over seven
-    /// cases in the twenty-second session and not kept: better on two patchworks, worse on
-    /// the other cases, far worse under a given lighting (ARCHITECTURE.md).
+    /// cases and not kept: better on two patchworks, worse on the other cases, far worse
+    /// under a given lighting (ARCHITECTURE.md).
     pub refine_sharpened: bool,
     /// The lobe consensus of the final maps ([`Solver::lobe_consensus`]; not in the
     /// paper): a point whose lobe differs from the medoid lobe of itself and its
