@@ -154,7 +154,7 @@ pub fn load_traces(capture: &Path, points: &str) -> anyhow::Result<(Capture, Tra
 }
 
 /// `analytic_lobes` where the lighting is given: with `--lighting`, the issue's
-/// 128x128-point patchwork relights at 10.6% with it against 15.0% without (ARCHITECTURE).
+/// 128x128-point patchwork relights at 10.6% with it against 15.0% without (docs/measurements.md).
 pub const GIVEN_LIGHTING_ANALYTIC_LOBES: f32 = 0.3;
 
 /// Runs the command.

@@ -48,7 +48,7 @@ pub struct WalkParams {
     /// `studio.exr` patchwork (`afm validate oracle --only lighting`), the texels that
     /// hold the truth's light sources kept 55% of their energy at 0.01 and 69% at 0.001,
     /// and the lighting error fell from 72% to 58%. Default 0.001 (measured in the whole
-    /// reconstruction in ARCHITECTURE.md).
+    /// reconstruction in docs/measurements.md).
     pub lambda: f32,
     /// Exponent of the sparse gradient prior (0.8).
     pub exponent: f32,

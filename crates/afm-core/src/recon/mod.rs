@@ -82,7 +82,7 @@ pub struct Params {
     /// it comes out narrow (the metal of the `studio.exr` patchwork: 0.58 of its true 95%
     /// angle), and a footprint at its 95% angle cuts off the tail every later estimate
     /// would need to widen; the diffuse albedo takes the tail's energy instead. 3 lets
-    /// the later estimates widen (measured in ARCHITECTURE.md; it was 1.2).
+    /// the later estimates widen (measured in docs/measurements.md; it was 1.2).
     #[serde(default = "default_footprint_scale")]
     pub footprint_scale: f32,
     /// The initialisation's lighting solve sees the first NDFs widened by this factor
@@ -91,7 +91,7 @@ pub struct Params {
     /// the traces' blur into itself; the alternation then settles in a state of the same
     /// objective that relights worse. The points keep their own NDFs; the bandwidth halt
     /// sees the wider lobes too, so the first lighting stops a level coarser. Default 2
-    /// (measured in ARCHITECTURE.md: the 128x128 capture 23.4% to 21.0%).
+    /// (measured in docs/measurements.md: the 128x128 capture 23.4% to 21.0%).
     #[serde(default = "default_one")]
     pub init_lighting_widening: f32,
     /// Measure the initial NDF's footprint (§4.4's 95% angle, times `footprint_scale`) as in
@@ -168,7 +168,7 @@ pub struct Params {
     /// with its edges restored by the shock filter) rather than the current estimate.
     /// Off (lobes under the current lighting, which eq. 5 scores) was measured over seven
     /// cases and not kept: better on two patchworks, worse on the other cases, far worse
-    /// under a given lighting (ARCHITECTURE.md).
+    /// under a given lighting (docs/measurements.md).
     pub refine_sharpened: bool,
     /// The lobe consensus of the final maps ([`Solver::lobe_consensus`]; not in the
     /// paper): a point whose lobe differs from the medoid lobe of itself and its
@@ -261,7 +261,7 @@ pub struct Params {
     /// the truth's on the ratio-0.05 spheres under `studio.exr`) that relight as
     /// highlights. One decision for the object, unlike [`Params::specular_min_gain`]'s per
     /// point one, keeps the real, poorly fitted lobes of a glossy object (measured in
-    /// ARCHITECTURE.md). 0 turns it off; default 0.5. With
+    /// docs/measurements.md). 0 turns it off; default 0.5. With
     /// [`Params::specular_min_gain_own_lighting`] (the default) the decision is made once,
     /// after the alternation, by that rule instead, and this value only turns it on.
     #[serde(default = "default_specular_min_gain_global")]
@@ -279,7 +279,7 @@ pub struct Params {
     /// there in the first iteration, a ratio-0.05 sphere 26.9%, and the coat was dropped.
     /// After the alternation, against the diffuse model under its own lighting, Spot's coat
     /// gains 32.0% and the spurious lobes of the ratio-0.05 spheres under `studio.exr`
-    /// 15.5-22.2%; default 0.27, between the two. Measured in ARCHITECTURE.md. Checkpoints
+    /// 15.5-22.2%; default 0.27, between the two. Measured in docs/measurements.md. Checkpoints
     /// written before this key ran with 0.
     #[serde(default)]
     pub specular_min_gain_own_lighting: f32,
@@ -288,13 +288,13 @@ pub struct Params {
     /// point with fewer than [`albedo::MIN_DIFFUSE_ONLY_OBSERVATIONS`] such views uses
     /// them all). At grazing views a pixel covers a long strip of surface, so a point's
     /// sample mixes its neighbours' albedos and a range of normals. Measured in
-    /// ARCHITECTURE.md. Checkpoints written before this key ran with 0.
+    /// docs/measurements.md. Checkpoints written before this key ran with 0.
     #[serde(default)]
     pub diffuse_only_min_cos_view: f32,
     /// Where that selection drops the specular term, the lighting is fitted to the
     /// diffuse observations as a non-negative cube map of this many texels per edge
     /// ([`diffuse_lighting`]; not in the paper; 0 keeps the lighting the initialisation
-    /// left). Measured in ARCHITECTURE.md. Checkpoints written before this key ran with 0.
+    /// left). Measured in docs/measurements.md. Checkpoints written before this key ran with 0.
     #[serde(default)]
     pub diffuse_only_lighting_n: usize,
     /// Strength of the prior on each point's split between diffuse and specular albedo
