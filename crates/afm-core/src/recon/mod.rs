@@ -12,7 +12,8 @@
 //! lighting's mean luminance is 1, the albedos carry the rest) and white-balancing the
 //! lighting by the gray-world assumption (§5). The loop stops when the relative change of
 //! the objective (eq. 5, as the mean squared residual over the mean squared observation)
-//! falls below `Params::convergence_tol` or after `Params::iterations` iterations.
+//! falls below `Params::convergence_tol` in `Params::convergence_iterations` consecutive
+//! iterations, or after `Params::iterations` iterations.
 //!
 //! The state after every iteration is a [`Checkpoint`]; a run resumed from it ends with
 //! the same result as an uninterrupted one because every random choice is seeded from
@@ -62,8 +63,16 @@ pub fn bandwidth_angle_rad(ndf: &TabulatedNdf, energy: f32, from_core: bool) -> 
 pub struct Params {
     /// Maximum number of NDF/albedo/lighting iterations after the initialisation.
     pub iterations: usize,
-    /// Stop when the objective changes by less than this fraction.
+    /// Stop when the objective changes by less than this fraction ...
     pub convergence_tol: f64,
+    /// ... in this many consecutive iterations (not in the paper, which does not say what
+    /// converged means). One iteration below the tolerance is often a stall, not the end:
+    /// each iteration lowers `tau_r` by 10%, and the edges it adds can move the solution
+    /// again. On the demo's patchwork at 48x48 points and 180 frames the objective changed
+    /// by 0.80% at the second iteration, then fell by 51% at the third (0.0350 to 0.0171).
+    /// Default 2. Checkpoints written before this key ran with 1.
+    #[serde(default = "default_one_iteration")]
+    pub convergence_iterations: usize,
     pub seed: u64,
     /// Spherical Gaussian blur before the shock filter (sr, §4.1: 0.01).
     pub blur_sr: f32,
@@ -378,6 +387,10 @@ fn default_specular_min_gain_global() -> f32 {
     0.5
 }
 
+fn default_one_iteration() -> usize {
+    1
+}
+
 fn default_two() -> usize {
     2
 }
@@ -395,11 +408,32 @@ fn default_densify_refine_ratio() -> f32 {
     1.5
 }
 
+impl Params {
+    /// Whether an iteration whose objective changed by `relative_change` ends the
+    /// alternation, after the iterations in `history`: the change is below
+    /// [`Params::convergence_tol`] in this and the [`Params::convergence_iterations`] - 1
+    /// iterations before it.
+    pub fn converged_after(&self, history: &[IterationStats], relative_change: f64) -> bool {
+        let below = |change: f64| change < self.convergence_tol;
+        let needed = self.convergence_iterations.max(1);
+        // The initialisation's entry (iteration 0) has no change of its own.
+        let before: Vec<f64> = history
+            .iter()
+            .rev()
+            .filter(|h| h.iteration >= 1)
+            .take(needed - 1)
+            .map(|h| h.relative_change)
+            .collect();
+        below(relative_change) && before.len() == needed - 1 && before.into_iter().all(below)
+    }
+}
+
 impl Default for Params {
     fn default() -> Self {
         Params {
             iterations: 4,
             convergence_tol: 0.01,
+            convergence_iterations: 2,
             seed: 1,
             blur_sr: 0.01,
             shock_tol: 0.01,
@@ -2153,7 +2187,11 @@ impl<'a> Solver<'a> {
             percentile(e95.clone(), 0.5),
             percentile(e95, 0.9),
         ];
-        if it >= 2 && stats.relative_change < self.params.convergence_tol {
+        if it >= 2
+            && self
+                .params
+                .converged_after(&ck.history, stats.relative_change)
+        {
             ck.converged = true;
         }
         if given.is_some() && (ck.converged || it >= self.params.iterations) {
@@ -2576,6 +2614,40 @@ impl<'a> Solver<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn convergence_needs_the_change_below_the_tolerance_in_consecutive_iterations() {
+        let entry = |iteration: usize, relative_change: f64| IterationStats {
+            iteration,
+            relative_change,
+            ..Default::default()
+        };
+        // The initialisation (iteration 0) records no change; it never counts as one.
+        let history = [entry(0, 0.0), entry(1, 0.9), entry(2, 0.008)];
+        let params = |needed: usize| Params {
+            convergence_iterations: needed,
+            ..Params::default()
+        };
+        // A stall after a large change is not convergence under the default 2 ...
+        assert!(!params(2).converged_after(&history[..2], 0.008));
+        // ... two changes below 1% in a row are, and a change above it never is.
+        assert!(params(2).converged_after(&history, 0.004));
+        assert!(!params(2).converged_after(&history, 0.02));
+        // 1 is the paper-literal rule (and checkpoints written before the key).
+        assert!(params(1).converged_after(&history[..2], 0.008));
+        // 3 needs three changes; the initialisation's entry does not make up the count.
+        assert!(!params(3).converged_after(&[entry(0, 0.0), entry(1, 0.005)], 0.005));
+        assert!(!params(3).converged_after(&history[..1], 0.0));
+        let three = [entry(0, 0.0), entry(1, 0.005), entry(2, 0.005)];
+        assert!(params(3).converged_after(&three, 0.005));
+        // Old checkpoints without the key resume with the old rule.
+        let mut json = serde_json::to_value(Params::default()).unwrap();
+        json.as_object_mut()
+            .unwrap()
+            .remove("convergence_iterations");
+        let old: Params = serde_json::from_value(json).unwrap();
+        assert_eq!(old.convergence_iterations, 1);
+    }
 
     #[test]
     fn a_checkpoint_resumes_under_other_iterations_and_final_pass_keys_only() {
