@@ -417,14 +417,13 @@ impl Params {
         let below = |change: f64| change < self.convergence_tol;
         let needed = self.convergence_iterations.max(1);
         // The initialisation's entry (iteration 0) has no change of its own.
-        let before: Vec<f64> = history
+        let run_before = history
             .iter()
             .rev()
             .filter(|h| h.iteration >= 1)
-            .take(needed - 1)
-            .map(|h| h.relative_change)
-            .collect();
-        below(relative_change) && before.len() == needed - 1 && before.into_iter().all(below)
+            .take_while(|h| below(h.relative_change))
+            .count();
+        below(relative_change) && run_before + 1 >= needed
     }
 }
 
