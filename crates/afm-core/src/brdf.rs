@@ -132,6 +132,11 @@ pub struct Microfacet {
     /// Angle (rad) holding 90% of the NDF's projected energy: the lobe's core, which
     /// fast evaluation resolves on a finer level than the tails.
     pub core_rad: f32,
+    /// Angle (rad) holding half of the NDF's projected energy: where it is narrower than
+    /// the finest texels, fast evaluation integrates the core below the texel
+    /// ([`crate::integral::core_split`]). A spike on a broad lobe holds little energy and
+    /// leaves it wide, so it costs nothing there.
+    pub half_energy_rad: f32,
 }
 
 /// The geometric part of the specular term for unit vectors in any common frame:
@@ -184,6 +189,7 @@ impl Microfacet {
             ndf,
             shadow,
             core_rad: ndf.energy_angle_rad(CORE_ENERGY),
+            half_energy_rad: ndf.energy_angle_rad(0.5),
         }
     }
 

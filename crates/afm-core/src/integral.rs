@@ -1,10 +1,14 @@
 //! The trace integral of eq. 6, `L(x, t) = sum_texels f_r E (n . w) dw`, for many
 //! point-frames at once, behind one [`TraceBackend`] trait with two CPU implementations:
 //!
-//! * [`BruteForce`]: every texel of the finest cube map, the reference;
+//! * [`BruteForce`]: every texel of the finest cube map at its centre, the reference
+//!   wherever those texels resolve the lobe ([`core_split`] 1);
 //! * [`Prefiltered`]: the diffuse term from a prefiltered irradiance cube map, and the
 //!   specular term summed only over the NDF's footprint on the pyramid level whose texels
-//!   match the lobe's width.
+//!   match the lobe's width; a core narrower than the finest texels is integrated on
+//!   children of the texels near it ([`subdivided_texel`]), as the lighting kernel of
+//!   §4.3 integrates it, so the trace of a sharp lobe does not depend on where its mirror
+//!   direction falls between texel centres.
 //!
 //! `afm-gpu` implements the same trait with WGSL compute shaders; the shared test suite
 //! (`tests/` and `afm-gpu`'s tests) holds every backend to the brute-force reference.
@@ -129,7 +133,10 @@ pub fn irradiance_map(src: &CubeMap, src_geo: &CubeGeometry, n: usize) -> CubeMa
     })
 }
 
-/// Reference backend: every texel of the finest level for every query.
+/// Reference backend: every texel of the finest level for every query, at its centre.
+/// Where a lobe's core is narrower than those texels ([`core_split`] above 1) the sum
+/// aliases; [`Prefiltered`] integrates such cores on children, and the white-furnace
+/// test of a sharp lobe holds it to an independent quadrature instead.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct BruteForce;
 
@@ -210,29 +217,54 @@ impl Prefiltered {
         } else {
             2.0 // never descend when both levels are the same
         };
-        let mut acc = Vec3::ZERO;
+        // Where even the fine level's texels are wider than the core, texel centres alias
+        // the lobe (a core between centres is missed, one on a centre counts a whole
+        // texel): texels near the core are integrated on children, under the bilinear
+        // interpolation of the fine level, as the lighting kernel integrates them.
+        let half = brdf.half_energy_rad;
+        let ftexel = std::f32::consts::FRAC_PI_2 / fmap.n as f32;
+        let split = core_split(ftexel, half);
+        let cos_core = if split > 1 {
+            (4.0 * half + 1.5 * ftexel).min(std::f32::consts::PI).cos()
+        } else {
+            2.0
+        };
         let lobe = FastLobe::new(brdf, n, wo);
-        let mut add = |wi: Vec3, e: Vec3, sa: f32| {
-            let w = lobe.weight(wi);
-            if w > 0.0 {
-                acc += e * (w * sa);
+        let weight = |wi: Vec3| lobe.weight(wi);
+        let fine_texel = |kf: usize| -> Vec3 {
+            let wi = fgeo.direction[kf];
+            if wi.dot(r) >= cos_core {
+                subdivided_texel(fmap, kf, split, weight)
+            } else {
+                let w = weight(wi);
+                if w > 0.0 {
+                    fmap.data[kf] * (w * fgeo.solid_angle_sr[kf])
+                } else {
+                    Vec3::ZERO
+                }
             }
         };
+        let mut acc = Vec3::ZERO;
         let cn = cmap.n;
         cgeo.for_each_in_cone(r, cone, |k| {
             let wi = cgeo.direction[k];
-            if wi.dot(r) >= cos_inner {
+            if factor == 1 {
+                // One level serves both: the coarse texel is the fine one.
+                acc += fine_texel(k);
+            } else if wi.dot(r) >= cos_inner {
                 let face = k / (cn * cn);
                 let j = (k / cn) % cn;
                 let i = k % cn;
                 for b in 0..factor {
                     for a in 0..factor {
-                        let kf = fmap.index(face, i * factor + a, j * factor + b);
-                        add(fgeo.direction[kf], fmap.data[kf], fgeo.solid_angle_sr[kf]);
+                        acc += fine_texel(fmap.index(face, i * factor + a, j * factor + b));
                     }
                 }
             } else {
-                add(wi, cmap.data[k], cgeo.solid_angle_sr[k]);
+                let w = weight(wi);
+                if w > 0.0 {
+                    acc += cmap.data[k] * (w * cgeo.solid_angle_sr[k]);
+                }
             }
         });
         acc
@@ -249,6 +281,51 @@ impl Prefiltered {
         }
         diffuse + brdf.rho_s * Self::specular_one(env, brdf, n, wo)
     }
+}
+
+/// Most children per texel edge of the sub-texel integration of a lobe's core.
+pub const MAX_CORE_SPLIT: usize = 4;
+
+/// Children per texel edge that resolve a lobe whose NDF holds half its projected energy
+/// within `half_energy_rad` ([`Microfacet::half_energy_rad`]) on texels `texel_rad` wide
+/// (a power of two, at most [`MAX_CORE_SPLIT`]); 1 where the texels already do. An
+/// incoming-direction lobe is about twice as wide as its NDF, so children no wider than
+/// that angle give its core at least four across.
+#[inline]
+pub fn core_split(texel_rad: f32, half_energy_rad: f32) -> usize {
+    let s = (texel_rad / half_energy_rad.max(1e-4)).ceil().max(1.0) as usize;
+    s.next_power_of_two().min(MAX_CORE_SPLIT)
+}
+
+/// `integral over texel k of weight(wi) E(wi) dwi` on `split x split` children of texel
+/// `k` of `map`, with `E` the map's bilinear interpolation ([`CubeMap::lookup`]) and each
+/// child's solid angle from the face plane's area element (`ds dt / r^3`).
+pub fn subdivided_texel(
+    map: &CubeMap,
+    k: usize,
+    split: usize,
+    weight: impl Fn(Vec3) -> f32,
+) -> Vec3 {
+    let n = map.n;
+    let face = k / (n * n);
+    let j = (k / n) % n;
+    let i = k % n;
+    let step = 2.0 / (n * split) as f32;
+    let mut acc = Vec3::ZERO;
+    for b in 0..split {
+        let t = ((j * split + b) as f32 + 0.5) * step - 1.0;
+        for a in 0..split {
+            let s = ((i * split + a) as f32 + 0.5) * step - 1.0;
+            let d = crate::cubemap::face_to_direction(face, s, t);
+            let inv_len = d.length().recip();
+            let wi = d * inv_len;
+            let w = weight(wi);
+            if w > 0.0 {
+                acc += map.lookup(wi) * (w * step * step * inv_len * inv_len * inv_len);
+            }
+        }
+    }
+    acc
 }
 
 /// `acos` to about 7e-5 rad (Abramowitz and Stegun 4.4.45), several times cheaper than
@@ -511,6 +588,35 @@ mod tests {
             let albedo = crate::brdf::directional_albedo(&mats[0], wo_local, 400, 256);
             let l = BruteForce::eval_one(&env, &mats[0], n, v);
             assert!((l - albedo).abs().max_element() < 5e-3, "{l} vs {albedo}");
+        }
+    }
+
+    #[test]
+    fn a_lobe_narrower_than_the_texels_keeps_its_energy_wherever_it_falls() {
+        // A GGX 0.03 lobe on a 16-texel map (texels about 0.1 rad, three times the angle
+        // holding half its energy) under a constant white environment: the radiance is the
+        // directional albedo (independent quadrature) wherever the mirror direction falls
+        // between texel centres. Summing texel centres alone, it swung by factors of
+        // several as the lobe moved across a texel.
+        let env = Lighting::new(CubeMap::constant(16, Vec3::ONE));
+        let brdf = Microfacet::new(Vec3::ZERO, Vec3::ONE, TabulatedNdf::ggx(0.03));
+        assert!(core_split(std::f32::consts::FRAC_PI_2 / 16.0, brdf.half_energy_rad) > 1);
+        let mut seed = 23u64;
+        for theta in [0.0f32, 0.6] {
+            let wo_local = Vec3::new(theta.sin(), 0.0, theta.cos());
+            let albedo = crate::brdf::directional_albedo(&brdf, wo_local, 1000, 1024).x;
+            let mut worst = 0.0f32;
+            for _ in 0..200 {
+                let n = unit(&mut seed);
+                let (t, _) = crate::cubemap::tangent_frame(n);
+                let v = n * theta.cos() + t * theta.sin();
+                let l = Prefiltered::specular_one(&env, &brdf, n, v).x;
+                worst = worst.max((l / albedo - 1.0).abs());
+            }
+            assert!(
+                worst < 0.02,
+                "theta_o {theta}: worst {worst} (albedo {albedo})"
+            );
         }
     }
 
