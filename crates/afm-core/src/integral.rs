@@ -290,7 +290,9 @@ pub const MAX_CORE_SPLIT: usize = 4;
 /// within `half_energy_rad` ([`Microfacet::half_energy_rad`]) on texels `texel_rad` wide
 /// (a power of two, at most [`MAX_CORE_SPLIT`]); 1 where the texels already do. An
 /// incoming-direction lobe is about twice as wide as its NDF, so children no wider than
-/// that angle give its core at least four across.
+/// that angle give its core about four across (fewer where the cap binds: below a quarter
+/// of the texel, sharper than any synthetic material here; the cap bounds the cost of the
+/// recovered lobes' spikes).
 #[inline]
 pub fn core_split(texel_rad: f32, half_energy_rad: f32) -> usize {
     let s = (texel_rad / half_energy_rad.max(1e-4)).ceil().max(1.0) as usize;
@@ -596,8 +598,8 @@ mod tests {
         // A GGX 0.03 lobe on a 16-texel map (texels about 0.1 rad, three times the angle
         // holding half its energy) under a constant white environment: the radiance is the
         // directional albedo (independent quadrature) wherever the mirror direction falls
-        // between texel centres. Summing texel centres alone, it swung by factors of
-        // several as the lobe moved across a texel.
+        // between texel centres. Summing texel centres alone, it was up to 47% off as the
+        // lobe moved across a texel.
         let env = Lighting::new(CubeMap::constant(16, Vec3::ONE));
         let brdf = Microfacet::new(Vec3::ZERO, Vec3::ONE, TabulatedNdf::ggx(0.03));
         assert!(core_split(std::f32::consts::FRAC_PI_2 / 16.0, brdf.half_energy_rad) > 1);
