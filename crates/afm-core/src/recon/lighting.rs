@@ -1213,6 +1213,53 @@ mod tests {
     use crate::ndf::TabulatedNdf;
 
     #[test]
+    fn the_kernel_and_the_fast_path_integrate_a_sharp_lobe_over_an_edge_alike() {
+        // A GGX 0.03 lobe on a 16-texel map with a hard edge (x > 0 bright): both the
+        // kernel (children of an exact finer geometry, bilinear taps) and
+        // `Prefiltered::specular_one` (children on the face plane, bilinear lookups)
+        // integrate the lobe over the bilinearly interpolated map, with mirror directions
+        // near the edge, where nearest-texel children or a wrong child geometry differ.
+        let n = 16;
+        let env = CubeMap::from_fn(n, |d| Vec3::splat(if d.x > 0.0 { 4.0 } else { 1.0 }));
+        let brdf = Microfacet::new(Vec3::ZERO, Vec3::ONE, TabulatedNdf::ggx(0.03));
+        assert!(
+            crate::integral::core_split(
+                std::f32::consts::FRAC_PI_2 / n as f32,
+                brdf.half_energy_rad
+            ) > 1
+        );
+        let mut rng = Rng::new(5);
+        let mut rnd = || rng.uniform();
+        let obs: Vec<LightingObservation> = (0..200)
+            .map(|_| {
+                // A mirror direction within 0.15 rad of the edge's great circle x = 0.
+                let phi = rnd() * std::f32::consts::TAU;
+                let r = Vec3::new(0.3 * (rnd() - 0.5), phi.cos(), phi.sin()).normalize();
+                let theta = 0.5 * rnd();
+                let (t, _) = crate::cubemap::tangent_frame(r);
+                let nrm = (r * theta.cos() + t * theta.sin()).normalize();
+                let v = (2.0 * r.dot(nrm) * nrm - r).normalize();
+                LightingObservation {
+                    normal_world: nrm,
+                    view_world: v,
+                    specular_observed: Vec3::ZERO,
+                    observed: Vec3::ZERO,
+                    weight: 1.0,
+                    material: 0,
+                }
+            })
+            .collect();
+        let kernel = LightingProblem::new(n, obs.clone(), &[brdf]).predict(&env);
+        let lighting = Lighting::new(env);
+        let mut worst = 0.0f32;
+        for (o, k) in obs.iter().zip(&kernel) {
+            let f = Prefiltered::specular_one(&lighting, &brdf, o.normal_world, o.view_world);
+            worst = worst.max((f.x - k.x).abs() / k.x.max(1e-3));
+        }
+        assert!(worst < 0.05, "worst relative difference {worst}");
+    }
+
+    #[test]
     fn random_walk_lowers_the_objective_of_a_toy_deconvolution() {
         // Observations of a glossy sphere under a studio map; the walk starts from a
         // flat grey map and must lower eq. 16 and move towards the truth.
