@@ -14,14 +14,15 @@ const NDF_SAMPLES: u32 = 32u;
 const SHADOW_SAMPLES: u32 = 64u;
 
 // One BRDF, laid out as afm_gpu's `GpuMaterial` (432 bytes). Storage-buffer arrays of f32
-// have a stride of 4, so the tables pack densely; the explicit padding after `lambda_rad`
-// keeps `shadow` where the Rust struct puts it (offset 176).
+// have a stride of 4, so the tables pack densely; `half_energy_rad` and the explicit
+// padding after `lambda_rad` keep `shadow` where the Rust struct puts it (offset 176).
 struct Material {
     rho_d: vec4<f32>,
     rho_s: vec4<f32>,
     ndf: array<f32, 32>,
     lambda_rad: f32,
-    pad0: f32,
+    // afm_core::brdf::Microfacet::half_energy_rad.
+    half_energy_rad: f32,
     pad1: f32,
     pad2: f32,
     shadow: array<f32, 64>,

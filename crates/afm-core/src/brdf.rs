@@ -60,6 +60,22 @@ impl ShadowTable {
     pub fn from_ndf(ndf: &TabulatedNdf) -> ShadowTable {
         let mut samples = [0.0f32; SHADOW_SAMPLES];
         let step = ndf.lambda_rad as f64 / (NDF_SAMPLES - 1) as f64;
+        // D is linear on each segment and the rest of the integrand is smooth, so a
+        // 2-point Gauss rule per segment is accurate (exact for cubics). The nodes do not
+        // depend on the table entry: their weight `step/2 D sin`, `sin` and `cos` are
+        // computed once (the same products in the same order as per entry).
+        let mut nodes = [(0.0f64, 0.0f64, 0.0f64); 2 * (NDF_SAMPLES - 1)];
+        for seg in 0..NDF_SAMPLES - 1 {
+            let a = seg as f64 * step;
+            let (d0, d1) = (ndf.samples[seg] as f64, ndf.samples[seg + 1] as f64);
+            for (m, x) in [-GAUSS2, GAUSS2].into_iter().enumerate() {
+                let u = 0.5 + 0.5 * x;
+                let th = a + u * step;
+                let d = d0 + (d1 - d0) * u;
+                let (sh, ch) = th.sin_cos();
+                nodes[2 * seg + m] = (0.5 * step * d * sh, sh, ch);
+            }
+        }
         for (k, g) in samples.iter_mut().enumerate() {
             let theta = k as f64 / (SHADOW_SAMPLES - 1) as f64 * std::f64::consts::FRAC_PI_2;
             let (st, ct) = theta.sin_cos();
@@ -67,19 +83,9 @@ impl ShadowTable {
                 *g = 0.0;
                 continue;
             }
-            // D is linear on each segment and the rest of the integrand is smooth, so a
-            // 2-point Gauss rule per segment is accurate (exact for cubics).
             let mut denom = 0.0;
-            for seg in 0..NDF_SAMPLES - 1 {
-                let a = seg as f64 * step;
-                let (d0, d1) = (ndf.samples[seg] as f64, ndf.samples[seg + 1] as f64);
-                for x in [-GAUSS2, GAUSS2] {
-                    let u = 0.5 + 0.5 * x;
-                    let th = a + u * step;
-                    let d = d0 + (d1 - d0) * u;
-                    let (sh, ch) = th.sin_cos();
-                    denom += 0.5 * step * d * sh * clamped_cos_azimuth_integral(ch * ct, sh * st);
-                }
+            for &(w, sh, ch) in &nodes {
+                denom += w * clamped_cos_azimuth_integral(ch * ct, sh * st);
             }
             *g = if denom > 0.0 {
                 (ct / denom).clamp(0.0, 1.0) as f32
@@ -137,6 +143,10 @@ pub struct Microfacet {
     /// ([`crate::integral::core_split`]). A spike on a broad lobe holds little energy and
     /// leaves it wide, so it costs nothing there.
     pub half_energy_rad: f32,
+    /// Where the NDF is zero from on ([`TabulatedNdf::support_rad`]): fast evaluation
+    /// gathers texels within twice this angle of the mirror direction, since an incoming
+    /// direction `w_i` lies within `2 theta_h` of it.
+    pub support_rad: f32,
 }
 
 /// The geometric part of the specular term for unit vectors in any common frame:
@@ -183,13 +193,15 @@ impl Microfacet {
         ndf: TabulatedNdf,
         shadow: ShadowTable,
     ) -> Microfacet {
+        let [core_rad, half_energy_rad] = ndf.energy_angles_rad([CORE_ENERGY, 0.5]);
         Microfacet {
             rho_d,
             rho_s,
             ndf,
             shadow,
-            core_rad: ndf.energy_angle_rad(CORE_ENERGY),
-            half_energy_rad: ndf.energy_angle_rad(0.5),
+            core_rad,
+            half_energy_rad,
+            support_rad: ndf.support_rad(),
         }
     }
 

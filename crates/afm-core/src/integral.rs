@@ -1,8 +1,8 @@
 //! The trace integral of eq. 6, `L(x, t) = sum_texels f_r E (n . w) dw`, for many
 //! point-frames at once, behind one [`TraceBackend`] trait with two CPU implementations:
 //!
-//! * [`BruteForce`]: every texel of the finest cube map at its centre, the reference
-//!   wherever those texels resolve the lobe ([`core_split`] 1);
+//! * [`BruteForce`]: every texel of the finest cube map at its centre, and a lobe core
+//!   narrower than those texels on children of the texels near it ([`core_split`]);
 //! * [`Prefiltered`]: the diffuse term from a prefiltered irradiance cube map, and the
 //!   specular term summed only over the NDF's footprint on the pyramid level whose texels
 //!   match the lobe's width; a core narrower than the finest texels is integrated on
@@ -133,10 +133,14 @@ pub fn irradiance_map(src: &CubeMap, src_geo: &CubeGeometry, n: usize) -> CubeMa
     })
 }
 
-/// Reference backend: every texel of the finest level for every query, at its centre.
-/// Where a lobe's core is narrower than those texels ([`core_split`] above 1) the sum
-/// aliases; [`Prefiltered`] integrates such cores on children, and the white-furnace
-/// test of a sharp lobe holds it to an independent quadrature instead.
+/// Reference backend: every texel of the finest level for every query, at its centre,
+/// except where the lobe's core is narrower than those texels ([`core_split`] above 1):
+/// the texels within `4 a + 1.5` texels of the mirror direction (`a` the half-energy
+/// angle) are then integrated on children under the map's bilinear interpolation
+/// ([`texel_children`]), as [`Prefiltered`] and the lighting kernel of §4.3 integrate
+/// them, so a sharp lobe's trace does not alias with where the mirror direction falls
+/// between texel centres. The white-furnace test of a sharp lobe holds both to an
+/// independent quadrature.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct BruteForce;
 
@@ -145,12 +149,34 @@ impl BruteForce {
     pub fn eval_one(env: &Lighting, brdf: &Microfacet, n: Vec3, wo: Vec3) -> Vec3 {
         let map = env.finest();
         let geo = &env.geometry[0];
-        if n.dot(wo) <= 0.0 {
+        let co = n.dot(wo);
+        if co <= 0.0 {
             return Vec3::ZERO;
         }
+        let texel = std::f32::consts::FRAC_PI_2 / map.n as f32;
+        let split = core_split(texel, brdf.half_energy_rad);
+        let r = (2.0 * co * n - wo).normalize();
+        let cos_core = if split > 1 {
+            (4.0 * brdf.half_energy_rad + 1.5 * texel)
+                .min(std::f32::consts::PI)
+                .cos()
+        } else {
+            2.0 // no texel is split
+        };
         let mut acc = Vec3::ZERO;
         for k in 0..map.len() {
             let wi = geo.direction[k];
+            if wi.dot(r) >= cos_core {
+                let mut texel_acc = Vec3::ZERO;
+                texel_children(map.n, k, split, |wc, step, inv_len| {
+                    if n.dot(wc) > 0.0 {
+                        let dw = step * step * inv_len * inv_len * inv_len;
+                        texel_acc += brdf.eval_cos(n, wc, wo) * map.lookup(wc) * dw;
+                    }
+                });
+                acc += texel_acc;
+                continue;
+            }
             if n.dot(wi) <= 0.0 {
                 continue;
             }
@@ -209,9 +235,11 @@ impl Prefiltered {
         let factor = fmap.n / factor;
         let r = (2.0 * co * n - wo).normalize();
         let ctexel = std::f32::consts::FRAC_PI_2 / cmap.n as f32;
-        // Half vectors within lambda of n give incoming directions within 2 lambda of r;
-        // a texel diagonal more keeps texels whose centre is just outside.
-        let cone = (2.0 * lambda + 1.5 * ctexel).min(std::f32::consts::PI);
+        // `w_i` is `w_o` turned half a turn about `h`, and `r` the same about `n`: the two
+        // half turns compose to a rotation by `2 theta_h`, so half vectors with non-zero
+        // `D` (within the support of n) give incoming directions within twice the support
+        // of r; a texel diagonal more keeps texels whose centre is just outside.
+        let cone = (2.0 * brdf.support_rad + 1.5 * ctexel).min(std::f32::consts::PI);
         let cos_inner = if factor > 1 {
             (2.0 * core + 1.5 * ctexel).min(std::f32::consts::PI).cos()
         } else {
@@ -299,34 +327,45 @@ pub fn core_split(texel_rad: f32, half_energy_rad: f32) -> usize {
     s.next_power_of_two().min(MAX_CORE_SPLIT)
 }
 
-/// `integral over texel k of weight(wi) E(wi) dwi` on `split x split` children of texel
-/// `k` of `map`, with `E` the map's bilinear interpolation ([`CubeMap::lookup`]) and each
-/// child's solid angle from the face plane's area element (`ds dt / r^3`).
-pub fn subdivided_texel(
-    map: &CubeMap,
-    k: usize,
-    split: usize,
-    weight: impl Fn(Vec3) -> f32,
-) -> Vec3 {
-    let n = map.n;
+/// The `split x split` children of texel `k` of a cube map with `n` texels per edge, in
+/// row order: `f(w, step, inv_len)` with each child's unit centre direction `w`, its edge
+/// `step` in face-plane coordinates and `1 / |d|` of its unnormalised direction, so that
+/// its solid angle from the face plane's area element is `step^2 inv_len^3` (`ds dt /
+/// r^3`, exact to second order in the child's size; the callers form that product
+/// themselves, in one order with their other factors).
+#[inline]
+pub fn texel_children(n: usize, k: usize, split: usize, mut f: impl FnMut(Vec3, f32, f32)) {
     let face = k / (n * n);
     let j = (k / n) % n;
     let i = k % n;
     let step = 2.0 / (n * split) as f32;
-    let mut acc = Vec3::ZERO;
     for b in 0..split {
         let t = ((j * split + b) as f32 + 0.5) * step - 1.0;
         for a in 0..split {
             let s = ((i * split + a) as f32 + 0.5) * step - 1.0;
             let d = crate::cubemap::face_to_direction(face, s, t);
             let inv_len = d.length().recip();
-            let wi = d * inv_len;
-            let w = weight(wi);
-            if w > 0.0 {
-                acc += map.lookup(wi) * (w * step * step * inv_len * inv_len * inv_len);
-            }
+            f(d * inv_len, step, inv_len);
         }
     }
+}
+
+/// `integral over texel k of weight(wi) E(wi) dwi` on `split x split` children of texel
+/// `k` of `map` ([`texel_children`]), with `E` the map's bilinear interpolation
+/// ([`CubeMap::lookup`]).
+pub fn subdivided_texel(
+    map: &CubeMap,
+    k: usize,
+    split: usize,
+    weight: impl Fn(Vec3) -> f32,
+) -> Vec3 {
+    let mut acc = Vec3::ZERO;
+    texel_children(map.n, k, split, |wi, step, inv_len| {
+        let w = weight(wi);
+        if w > 0.0 {
+            acc += map.lookup(wi) * (w * step * step * inv_len * inv_len * inv_len);
+        }
+    });
     acc
 }
 
@@ -599,7 +638,7 @@ mod tests {
         // holding half its energy) under a constant white environment: the radiance is the
         // directional albedo (independent quadrature) wherever the mirror direction falls
         // between texel centres. Summing texel centres alone, it was up to 47% off as the
-        // lobe moved across a texel.
+        // lobe moved across a texel; `BruteForce` the same.
         let env = Lighting::new(CubeMap::constant(16, Vec3::ONE));
         let brdf = Microfacet::new(Vec3::ZERO, Vec3::ONE, TabulatedNdf::ggx(0.03));
         assert!(core_split(std::f32::consts::FRAC_PI_2 / 16.0, brdf.half_energy_rad) > 1);
@@ -614,12 +653,43 @@ mod tests {
                 let v = n * theta.cos() + t * theta.sin();
                 let l = Prefiltered::specular_one(&env, &brdf, n, v).x;
                 worst = worst.max((l / albedo - 1.0).abs());
+                // The reference integrates the core on children too.
+                let b = BruteForce::eval_one(&env, &brdf, n, v).x;
+                worst = worst.max((b / albedo - 1.0).abs());
             }
             assert!(
                 worst < 0.02,
                 "theta_o {theta}: worst {worst} (albedo {albedo})"
             );
         }
+    }
+
+    #[test]
+    fn brute_force_and_the_fast_path_integrate_sharp_lobes_over_edges_alike() {
+        // GGX 0.02-0.05 on a 16-texel map with a hard-edged window: both split the texels
+        // near the core into the same children under the same bilinear interpolation, so
+        // they differ only by the fast path's arc cosine (7e-5 rad) and its irradiance map
+        // (no diffuse term here).
+        let env = Lighting::new(test_env(16));
+        let mut seed = 5u64;
+        let mut worst = 0.0f32;
+        for alpha in [0.02f32, 0.03, 0.05] {
+            let brdf = Microfacet::new(Vec3::ZERO, Vec3::ONE, TabulatedNdf::ggx(alpha));
+            assert!(core_split(std::f32::consts::FRAC_PI_2 / 16.0, brdf.half_energy_rad) > 1);
+            for _ in 0..300 {
+                let n = unit(&mut seed);
+                let mut v = unit(&mut seed);
+                if v.dot(n) < 0.1 {
+                    v = (v + n * 1.5).normalize();
+                }
+                let a = BruteForce::eval_one(&env, &brdf, n, v).x;
+                let b = Prefiltered::specular_one(&env, &brdf, n, v).x;
+                worst = worst.max((a - b).abs() / (a + 1e-3));
+            }
+        }
+        // Measured 8e-4; with the reference summing texel centres it is off by factors
+        // (a core between centres is missed).
+        assert!(worst < 3e-3, "worst relative difference {worst}");
     }
 
     #[test]

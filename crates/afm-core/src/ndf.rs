@@ -179,9 +179,26 @@ impl TabulatedNdf {
         })
     }
 
+    /// Where `D` is exactly zero from on (rad): the angle of the first sample after the
+    /// last non-zero one (the piecewise-linear table vanishes beyond it), at most
+    /// `lambda`; 0 for an all-zero table. A monotone fit often ends in zeros well inside
+    /// its footprint, and an integral over the lobe need not look past this.
+    pub fn support_rad(&self) -> f32 {
+        match self.samples.iter().rposition(|d| *d > 0.0) {
+            Some(k) => ((k + 1).min(NDF_SAMPLES - 1) as f32 * self.step_rad()).min(self.lambda_rad),
+            None => 0.0,
+        }
+    }
+
     /// Smallest `theta` holding `energy` of this NDF's projected integral (per-segment
     /// quadrature of the piecewise-linear table, linear within the segment).
     pub fn energy_angle_rad(&self, energy: f32) -> f32 {
+        self.energy_angles_rad([energy])[0]
+    }
+
+    /// [`TabulatedNdf::energy_angle_rad`] of several energy fractions, on one pass of the
+    /// cumulative integral.
+    pub fn energy_angles_rad<const N: usize>(&self, energies: [f32; N]) -> [f32; N] {
         let step = self.step_rad() as f64;
         let mut cum = [0.0f64; NDF_SAMPLES];
         for seg in 0..NDF_SAMPLES - 1 {
@@ -193,20 +210,22 @@ impl TabulatedNdf {
                 });
         }
         let total = cum[NDF_SAMPLES - 1];
-        if total <= 0.0 {
-            return self.lambda_rad;
-        }
-        let target = energy.clamp(0.0, 1.0) as f64 * total;
-        let k = cum
-            .partition_point(|&c| c < target)
-            .clamp(1, NDF_SAMPLES - 1);
-        let (c0, c1) = (cum[k - 1], cum[k]);
-        let f = if c1 > c0 {
-            (target - c0) / (c1 - c0)
-        } else {
-            0.0
-        };
-        (((k - 1) as f64 + f) * step) as f32
+        energies.map(|energy| {
+            if total <= 0.0 {
+                return self.lambda_rad;
+            }
+            let target = energy.clamp(0.0, 1.0) as f64 * total;
+            let k = cum
+                .partition_point(|&c| c < target)
+                .clamp(1, NDF_SAMPLES - 1);
+            let (c0, c1) = (cum[k - 1], cum[k]);
+            let f = if c1 > c0 {
+                (target - c0) / (c1 - c0)
+            } else {
+                0.0
+            };
+            (((k - 1) as f64 + f) * step) as f32
+        })
     }
 
     /// This NDF resampled on a new footprint `lambda` (zero beyond the old one) and

@@ -53,8 +53,10 @@ pub struct GpuMaterial {
     pub ndf: [f32; NDF_SAMPLES],
     /// NDF footprint (rad).
     pub lambda_rad: f32,
+    /// Angle holding half the NDF's projected energy (rad), for the sub-texel core.
+    pub half_energy_rad: f32,
     /// Puts `shadow` at offset 176, as WGSL does.
-    pub pad: [f32; 3],
+    pub pad: [f32; 2],
     /// The 64 samples of `G'`.
     pub shadow: [f32; SHADOW_SAMPLES],
 }
@@ -83,7 +85,8 @@ impl From<&Microfacet> for GpuMaterial {
             rho_s: vec4(m.rho_s),
             ndf: m.ndf.samples,
             lambda_rad: m.ndf.lambda_rad,
-            pad: [0.0; 3],
+            half_energy_rad: m.half_energy_rad,
+            pad: [0.0; 2],
             shadow: m.shadow.samples,
         }
     }
@@ -116,7 +119,8 @@ pub fn gpu_texels(env: &Lighting) -> Vec<GpuTexel> {
 }
 
 /// The brute-force trace integral on the GPU: one invocation per query, every texel of
-/// the finest map, the same sum in the same order as
+/// the finest map (a sharp lobe's core on children of its texels, with bilinear lookups
+/// across face seams), the same sum in the same order as
 /// [`afm_core::integral::BruteForce`]; results agree to f32 rounding (see the parity
 /// tests for the stated tolerance).
 pub struct GpuBruteForce {

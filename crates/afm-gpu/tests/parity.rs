@@ -99,6 +99,45 @@ fn gpu_brute_matches_cpu_reference() {
 }
 
 #[test]
+fn gpu_brute_integrates_a_sharp_lobe_on_children_like_the_cpu() {
+    // GGX 0.02-0.05 lobes on a 16-texel map (texels about 0.1 rad, wider than their
+    // cores): both sides split the texels near the mirror direction into children and
+    // interpolate the map bilinearly across face seams. The window's hard edges make a
+    // wrong child direction, solid angle or seam tap visible.
+    let Some(ctx) = context() else { return };
+    let gpu = GpuBruteForce::new(ctx).unwrap();
+    let env = Lighting::new(test_env(16));
+    let mats: Vec<Microfacet> = [0.02f32, 0.03, 0.05]
+        .iter()
+        .map(|&a| {
+            Microfacet::new(
+                Vec3::splat(0.1),
+                Vec3::new(1.0, 2.0, 3.0),
+                TabulatedNdf::ggx(a),
+            )
+        })
+        .collect();
+    let texel = std::f32::consts::FRAC_PI_2 / 16.0;
+    for m in &mats {
+        assert!(afm_core::integral::core_split(texel, m.half_energy_rad) > 1);
+    }
+    let mut seed = 0x5a11_u64;
+    let qs = queries(&mut seed, 600, mats.len());
+    let cpu = BruteForce.radiance(&env, &mats, &qs).unwrap();
+    let out = gpu.radiance(&env, &mats, &qs).unwrap();
+    // The tolerance of `gpu_brute_matches_cpu_reference`.
+    for (i, (c, g)) in cpu.iter().zip(&out).enumerate() {
+        let err = (*c - *g).abs().max_element();
+        assert!(
+            err <= 1e-3 * c.max_element() + 1e-5,
+            "query {i} ({:?}): cpu {c} vs gpu {g}",
+            qs[i]
+        );
+    }
+    assert!(cpu.iter().filter(|l| l.max_element() > 0.1).count() > qs.len() / 2);
+}
+
+#[test]
 fn lambertian_under_constant_environment_has_radiance_rho_d_times_e() {
     // Irradiance from a constant environment E is pi E, so L = rho_d E exactly (up to the
     // texel quadrature of the horizon, 2e-3 as in afm-core's test).

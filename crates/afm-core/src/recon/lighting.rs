@@ -381,7 +381,9 @@ impl LightingProblem {
                     return out;
                 }
                 let r = (2.0 * co * nrm - wo).normalize();
-                let cone = (2.0 * m.ndf.lambda_rad + 1.5 * texel).min(std::f32::consts::PI);
+                // `D` is zero beyond its support, and an incoming direction lies within
+                // `2 theta_h` of r (`Prefiltered::specular_one`).
+                let cone = (2.0 * m.support_rad + 1.5 * texel).min(std::f32::consts::PI);
                 let s = split[o.material as usize];
                 let fgeo = fine.iter().find(|(f, _)| *f == s).map(|(_, g)| g);
                 // Texels whose centre lies within this angle of r hold the core.

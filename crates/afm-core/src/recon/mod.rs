@@ -358,7 +358,10 @@ pub struct Params {
     pub densify_refine_ratio: f32,
     /// Observations per point that pass's albedo fits use at most (evenly thinned; 0: all).
     /// The pass's cost is these fits; measured as above, 80 instead of all (about 150 per
-    /// point) raised the relit error from 16.6% to 16.7% and halved their time.
+    /// point) raised the relit error from 16.6% to 16.7% and halved their time. 64 instead
+    /// of 80, redoing that pass alone from the checkpoint of the 128x128 capture:
+    /// relit 21.84% against 21.69%, and the 256x256-point run's albedo fits about a
+    /// quarter faster (see `docs/measurements.md`).
     #[serde(default)]
     pub densify_observations: usize,
     /// Observations per point that pass's NDF refinements use at most (0:
@@ -367,7 +370,8 @@ pub struct Params {
     /// (`--resume` redoes this pass alone), 80 instead of 160: the 256x256-point
     /// run densifies in 298 s instead of 391 s (its NDF part 110 s instead of 202 s),
     /// relit error 24.2% against 24.5%; the 128x128-point capture 23.5% against
-    /// 23.8%; Spot 9.02% against 9.01%.
+    /// 23.8%; Spot 9.02% against 9.01%. 64 (not kept): 22.57% against 21.69% on the
+    /// 128x128 capture's checkpoint.
     #[serde(default)]
     pub densify_refine_observations: usize,
 }
@@ -486,7 +490,7 @@ impl Default for Params {
             diffuse_only_lighting_n: 8,
             solve_points: 1024,
             densify_refine_ratio: default_densify_refine_ratio(),
-            densify_observations: 80,
+            densify_observations: 64,
             densify_refine_observations: 80,
         }
     }
