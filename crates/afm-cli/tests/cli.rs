@@ -236,14 +236,18 @@ fn relight_refuses_paths_climbing_out_of_the_output_folder() {
 }
 
 fn eval(result: &Path, report: &Path) -> Value {
-    let truth = capture().join("truth");
+    eval_against(result, &capture().join("truth"), "3", report)
+}
+
+/// `afm eval RESULT --truth TRUTH` on `views` novel views at 16 texels per edge, its report.
+fn eval_against(result: &Path, truth: &Path, views: &str, report: &Path) -> Value {
     let stdout = ok(&[
         "eval",
         s(result),
         "--truth",
-        s(&truth),
+        s(truth),
         "--views",
-        "3",
+        views,
         "--env-n",
         "16",
         "--out",
@@ -1255,20 +1259,7 @@ fn reconstruct_densifies_a_subset_and_resumes_to_the_same_maps() {
         "{err}"
     );
     // The densified result relights (every map loads and renders).
-    let stdout = ok(&[
-        "eval",
-        s(&out),
-        "--truth",
-        s(&cap.join("truth")),
-        "--views",
-        "2",
-        "--env-n",
-        "16",
-        "--out",
-        s(&dir.join("report.json")),
-    ]);
-    assert!(stdout.contains("diffuse albedo"), "{stdout}");
-    let report = read_json(&dir.join("report.json"));
+    let report = eval_against(&out, &cap.join("truth"), "2", &dir.join("report.json"));
     assert!(report["relight_mean"].as_f64().unwrap().is_finite());
 }
 
@@ -1432,4 +1423,95 @@ fn reconstruct_holds_a_given_lighting_and_records_it() {
     resume.extend_from_slice(&["--resume", "--lighting", "studio", "--lighting-n", "16"]);
     let err = fails(&resume);
     assert!(err.contains("another lighting"), "{err}");
+}
+
+#[test]
+fn a_diffuse_only_reconstruction_solves_its_albedos_over_pixel_footprints() {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("cli-footprint");
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let cap = dir.join("capture");
+    ok(&[
+        "synth",
+        "--out",
+        s(&cap),
+        "--material",
+        "diffuse-patchwork",
+        "--cells",
+        "2",
+        "--camera",
+        "ortho",
+        "--points",
+        "16x16",
+        "--width",
+        "64",
+        "--height",
+        "64",
+        "--frames",
+        "48",
+        "--env",
+        "studio",
+        "--env-n",
+        "16",
+        "--backend",
+        "cpu",
+    ]);
+    let out = dir.join("result");
+    let reconstruct = |extra: &[&str]| -> Output {
+        let mut args = vec![
+            "reconstruct",
+            s(&cap),
+            "--out",
+            s(&out),
+            "--points",
+            "16x16",
+            "--iterations",
+            "2",
+        ];
+        args.extend_from_slice(extra);
+        afm(&args)
+    };
+    let o = reconstruct(&[]);
+    let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(o.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("albedo over pixel footprints") && stderr.contains("pixel footprints "),
+        "no footprint stage in\n{stderr}"
+    );
+    let result = read_json(&out.join("result.json"));
+    let fp = &result["stats"]["footprint"];
+    assert!(fp["rows"].as_u64().unwrap() > 1000, "{fp}");
+    let (before, after) = (
+        fp["relative_rms_before"].as_f64().unwrap(),
+        fp["relative_rms_after"].as_f64().unwrap(),
+    );
+    assert!(after < 0.5 * before, "{fp}");
+    let score = |name: &str| -> f64 {
+        let report = eval_against(&out, &cap.join("truth"), "2", &dir.join(name));
+        report["diffuse_albedo"]["error"].as_f64().unwrap()
+    };
+    let with = score("with.json");
+    // The same run with the footprint solve off, by resuming (only the end is redone).
+    let params = dir.join("off.json");
+    let mut p = result["params"].clone();
+    p["footprint_samples_per_axis"] = 0.into();
+    std::fs::write(&params, p.to_string()).unwrap();
+    let o = reconstruct(&["--resume", "--params", s(&params)]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(read_json(&out.join("result.json"))["stats"]["footprint"].is_null());
+    let without = score("without.json");
+    eprintln!("diffuse albedo error: {with:.4} with the footprints, {without:.4} without");
+    assert!(
+        with < 0.5 * without,
+        "diffuse albedo error {with} with the footprints, {without} without"
+    );
+    // A key out of range is refused, naming it.
+    p["footprint_samples_per_axis"] = 100.into();
+    std::fs::write(&params, p.to_string()).unwrap();
+    let o = reconstruct(&["--resume", "--params", s(&params)]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("footprint_samples_per_axis is 100"),
+        "{err}"
+    );
 }

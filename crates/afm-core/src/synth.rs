@@ -76,6 +76,23 @@ impl MaterialParams {
         Microfacet::new(self.rho_d, self.rho_s, self.family.ndf(self.roughness))
     }
 
+    /// The four diffuse-only materials of `afm synth --material diffuse-patchwork`: red,
+    /// green, blue and a pale yellow, with no specular term.
+    pub fn diffuse_four() -> [MaterialParams; 4] {
+        [
+            Vec3::new(0.70, 0.20, 0.15),
+            Vec3::new(0.15, 0.50, 0.20),
+            Vec3::new(0.15, 0.25, 0.70),
+            Vec3::new(0.80, 0.75, 0.30),
+        ]
+        .map(|rho_d| MaterialParams {
+            rho_d,
+            rho_s: Vec3::ZERO,
+            family: NdfFamily::Ggx,
+            roughness: 0.3,
+        })
+    }
+
     /// The four materials of `afm demo`: a sharp glossy one, a rough glossy one, a
     /// coloured metal-like one and a diffuse one. With the paper's IOR of 1.3 the specular
     /// lobe reflects F(0) = 1.7% at normal incidence, so `rho_s` of a dielectric coat is

@@ -129,6 +129,15 @@ fn checkpoint_path(out: &Path) -> PathBuf {
 
 /// Loads a capture, its mesh and the traces of the `--points` point set.
 pub fn load_traces(capture: &Path, points: &str) -> anyhow::Result<(Capture, TraceSet)> {
+    let (capture, _, traces) = load_capture_traces(capture, points)?;
+    Ok((capture, traces))
+}
+
+/// [`load_traces`] with the capture's mesh.
+pub fn load_capture_traces(
+    capture: &Path,
+    points: &str,
+) -> anyhow::Result<(Capture, Mesh, TraceSet)> {
     let capture = Capture::load(capture)?;
     let mesh = Mesh::load(&capture.mesh_path()).with_context(|| {
         format!(
@@ -150,7 +159,7 @@ pub fn load_traces(capture: &Path, points: &str) -> anyhow::Result<(Capture, Tra
     let bar = progress(capture.frames.len(), "traces");
     let traces = TraceSet::from_capture(&capture, &mesh, set, |_| bar.inc(1))?;
     bar.finish_and_clear();
-    Ok((capture, traces))
+    Ok((capture, mesh, traces))
 }
 
 /// `analytic_lobes` where the lighting is given: with `--lighting`, the issue's
@@ -190,7 +199,7 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
             bail!("--lighting {spec}: the lighting is black everywhere");
         }
     }
-    let (capture, traces) = load_traces(&a.capture, &a.points)?;
+    let (capture, mesh, traces) = load_capture_traces(&a.capture, &a.points)?;
     let mut params = load_params(
         a.params.as_deref(),
         Params {
@@ -280,6 +289,8 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
                 cpath.display()
             );
         }
+        // The keys a resumed run may change are checked as a fresh run checks them.
+        afm_core::recon::check_solvable(&traces, &params)?;
         eprintln!(
             "resuming after iteration {}{}",
             ck.iteration,
@@ -312,6 +323,16 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
         }
         None => solver.finish(ck, edges),
     };
+    // A diffuse-only object's albedos over the pixel footprints of their observations.
+    let cap = match &solve_traces {
+        Some(_) => params.densify_observations,
+        None => 0,
+    };
+    let full = Solver::new(&traces, params.clone(), &bars);
+    if full.footprint_applies(&rec.checkpoint) {
+        stages.start("pixel footprints");
+    }
+    let (rec, footprint) = full.footprint_albedos(&mesh, rec, cap);
     stages.start("writing");
     let layout = traces.points.layout;
     let mut file = ResultFile::new(
@@ -335,6 +356,7 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
         "points": traces.n_points(),
         "frames": traces.n_frames(),
         "observations": observations,
+        "footprint": footprint,
         // Up to here: writing the maps below is not counted.
         "peak_rss_bytes": super::peak_rss_bytes(),
     });

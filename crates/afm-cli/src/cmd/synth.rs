@@ -183,20 +183,7 @@ fn material_layout(
             let materials: Vec<MaterialParams> = if a.material == "patchwork" {
                 MaterialParams::demo_four().to_vec()
             } else {
-                [
-                    Vec3::new(0.70, 0.20, 0.15),
-                    Vec3::new(0.15, 0.50, 0.20),
-                    Vec3::new(0.15, 0.25, 0.70),
-                    Vec3::new(0.80, 0.75, 0.30),
-                ]
-                .into_iter()
-                .map(|rho_d| MaterialParams {
-                    rho_d,
-                    rho_s: Vec3::ZERO,
-                    family: NdfFamily::Ggx,
-                    roughness: 0.3,
-                })
-                .collect()
+                MaterialParams::diffuse_four().to_vec()
             };
             if a.cells == 0 {
                 bail!("--cells must be at least 1");

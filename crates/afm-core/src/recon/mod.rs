@@ -23,6 +23,7 @@ pub mod albedo;
 pub mod densify;
 pub mod diffuse_lighting;
 pub mod edges;
+pub mod footprint;
 pub mod init;
 pub mod lighting;
 pub mod low_frequency;
@@ -306,6 +307,14 @@ pub struct Params {
     /// left). Measured in docs/measurements.md. Checkpoints written before this key ran with 0.
     #[serde(default)]
     pub diffuse_only_lighting_n: usize,
+    /// Where every point is diffuse-only, the diffuse albedos are solved once more at the
+    /// end, jointly over neighbouring points with each observation modelled as the pixel
+    /// footprint it is ([`footprint`]; not in the paper): the atlas's interpolation averaged
+    /// over this many samples per pixel axis (odd), then the trace's bilinear taps. 0 keeps
+    /// the per-point fits. Measured in docs/measurements.md. Checkpoints written before this
+    /// key ran with 0.
+    #[serde(default)]
+    pub footprint_samples_per_axis: u32,
     /// Strength of the prior on each point's split between diffuse and specular albedo
     /// ([`albedo::SplitPrior`]; not in the paper; 0 turns it off): the expected specular
     /// fraction is the median over the point and its nearest neighbours of the previous
@@ -488,6 +497,7 @@ impl Default for Params {
             monotone_materials: true,
             diffuse_only_min_cos_view: 0.5,
             diffuse_only_lighting_n: 8,
+            footprint_samples_per_axis: 3,
             solve_points: 1024,
             densify_refine_ratio: default_densify_refine_ratio(),
             densify_observations: 64,
@@ -631,8 +641,8 @@ impl Checkpoint {
     /// more) and the parameters only the final pass over every point reads
     /// ([`Solver::densify`], [`Solver::finish`]: `densify_refine_ratio`,
     /// `densify_observations`, `densify_refine_observations`, `lobe_consensus`,
-    /// `analytic_lobes`), which may
-    /// be changed to redo that pass alone.
+    /// `analytic_lobes`; [`Solver::footprint_albedos`]: `footprint_samples_per_axis`),
+    /// which may be changed to redo that pass alone.
     pub fn resumable_with(&self, params: &Params) -> bool {
         let mut p = params.clone();
         p.iterations = self.params.iterations;
@@ -641,6 +651,7 @@ impl Checkpoint {
         p.densify_refine_observations = self.params.densify_refine_observations;
         p.lobe_consensus = self.params.lobe_consensus;
         p.analytic_lobes = self.params.analytic_lobes;
+        p.footprint_samples_per_axis = self.params.footprint_samples_per_axis;
         p == self.params
     }
 }
@@ -683,6 +694,13 @@ pub fn check_solvable(traces: &TraceSet, params: &Params) -> crate::Result<()> {
     if !(w.is_finite() && w > 0.0) {
         return Err(crate::Error::invalid(format!(
             "the parameter init_lighting_widening is {w}; it must be a finite positive factor (1 leaves the first NDFs as they are)"
+        )));
+    }
+    let s = params.footprint_samples_per_axis;
+    if s > footprint::MAX_SAMPLES_PER_AXIS {
+        return Err(crate::Error::invalid(format!(
+            "the parameter footprint_samples_per_axis is {s}; at most {} samples per pixel axis (0 turns the footprint solve off)",
+            footprint::MAX_SAMPLES_PER_AXIS
         )));
     }
     let nf = traces.n_frames();
@@ -1895,17 +1913,10 @@ impl<'a> Solver<'a> {
                 // Frames seen from behind the surface (never valid in practice) predict 0,
                 // as `Prefiltered::eval_one` does.
                 let mut cos_view = Vec::new();
-                let frames: Vec<usize> = (0..tr.n_frames())
-                    .filter(|&f| tr.valid[tr.index(p, f)])
-                    .collect();
-                let stride = match cap {
-                    0 => 1,
-                    c => frames.len().div_ceil(c).max(1),
-                };
-                let obs: Vec<albedo::AlbedoObservation> = frames
-                    .iter()
-                    .step_by(stride)
-                    .map(|&f| {
+                let obs: Vec<albedo::AlbedoObservation> = tr
+                    .thinned_valid_frames(p, cap)
+                    .into_iter()
+                    .map(|f| {
                         let n = tr.normal_world(p, f);
                         let v = tr.view_world(p, f);
                         cos_view.push(n.dot(v));
@@ -2596,6 +2607,87 @@ impl<'a> Solver<'a> {
         }
     }
 
+    /// Whether [`Solver::footprint_albedos`] solves anything for `ck`: every point is
+    /// diffuse-only and [`Params::footprint_samples_per_axis`] is not 0.
+    pub fn footprint_applies(&self, ck: &Checkpoint) -> bool {
+        self.params.footprint_samples_per_axis > 0
+            && ck.points.iter().any(|p| p.seen)
+            && ck.points.iter().all(|p| p.rho_s.iter().all(|v| *v == 0.0))
+    }
+
+    /// [`footprint`]: where every point of `rec` is diffuse-only and
+    /// [`Params::footprint_samples_per_axis`] is not 0, its diffuse albedos solved jointly
+    /// over the pixel footprints of their observations (`mesh` is the traces' mesh; `cap`
+    /// the observations per point the last albedo fit used, 0 for all), the maps rebuilt.
+    /// Otherwise `rec` as it is and `None`.
+    pub fn footprint_albedos(
+        &self,
+        mesh: &crate::mesh::Mesh,
+        rec: Reconstruction,
+        cap: usize,
+    ) -> (Reconstruction, Option<footprint::FootprintStats>) {
+        let s = self
+            .params
+            .footprint_samples_per_axis
+            .min(footprint::MAX_SAMPLES_PER_AXIS);
+        if !self.footprint_applies(&rec.checkpoint) {
+            return (rec, None);
+        }
+        let t = Instant::now();
+        let tr = self.traces;
+        let Reconstruction {
+            mut checkpoint,
+            edges,
+            ..
+        } = rec;
+        let ck = &mut checkpoint;
+        let env = Lighting::new(Self::lighting_map(ck));
+        let min_cos = self.params.diffuse_only_min_cos_view;
+        let solve: Vec<bool> = ck.points.iter().map(|p| p.seen).collect();
+        let frames: Vec<Vec<usize>> = (0..tr.n_points())
+            .into_par_iter()
+            .map(|p| {
+                if solve[p] {
+                    footprint::fitted_frames(tr, p, cap, min_cos)
+                } else {
+                    Vec::new()
+                }
+            })
+            .collect();
+        let mut rho_d: Vec<Vec3> = ck
+            .points
+            .iter()
+            .map(|p| Vec3::from_array(p.rho_d))
+            .collect();
+        self.progress
+            .stage("albedo over pixel footprints", tr.n_frames() as u64);
+        let stats =
+            footprint::solve_diffuse_albedos(tr, mesh, &env, &frames, &solve, &mut rho_d, s, |n| {
+                self.progress.advance(n as u64)
+            });
+        for (ps, d) in ck.points.iter_mut().zip(&rho_d) {
+            if ps.seen {
+                ps.rho_d = d.to_array();
+            }
+        }
+        self.progress.message(&format!(
+            "  albedo over pixel footprints: {} observations, {} weights, relative RMS residual {:.4} -> {:.4} ({}), rows {:.1}s, solve {:.1}s",
+            stats.rows,
+            stats.entries,
+            stats.relative_rms_before,
+            stats.relative_rms_after,
+            if stats.kept {
+                "kept"
+            } else {
+                "not kept: the per-point fits stay"
+            },
+            stats.seconds_rows,
+            stats.seconds_solve
+        ));
+        ck.seconds.albedo += t.elapsed().as_secs_f64();
+        (self.reconstruction(checkpoint, edges), Some(stats))
+    }
+
     /// The result maps of a checkpoint. A final albedo fit under the final lighting makes
     /// the albedos consistent with it.
     pub fn finish(&self, mut ck: Checkpoint, edges: CubeMap) -> Reconstruction {
@@ -2681,6 +2773,7 @@ mod tests {
         assert!(with(&|p| p.densify_refine_observations = 0));
         assert!(with(&|p| p.lobe_consensus = 0.0));
         assert!(with(&|p| p.analytic_lobes = 0.5));
+        assert!(with(&|p| p.footprint_samples_per_axis = 1));
         // What the alternation reads is refused, even where the final pass reads it too.
         assert!(!with(&|p| p.seed = 7));
         assert!(!with(&|p| p.refine_observations = 40));

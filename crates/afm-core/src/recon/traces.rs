@@ -107,6 +107,19 @@ impl TraceSet {
         self.rotations[f]
     }
 
+    /// The frames in which point `p` is valid, thinned evenly to at most `cap` (every
+    /// `ceil(len / cap)`-th from the first; all of them where `cap` is 0).
+    pub fn thinned_valid_frames(&self, p: usize, cap: usize) -> Vec<usize> {
+        let frames: Vec<usize> = (0..self.n_frames())
+            .filter(|&f| self.valid[self.index(p, f)])
+            .collect();
+        let stride = match cap {
+            0 => 1,
+            c => frames.len().div_ceil(c).max(1),
+        };
+        frames.into_iter().step_by(stride).collect()
+    }
+
     /// Number of valid observations of point `p`.
     pub fn count_valid(&self, p: usize) -> usize {
         let f = self.n_frames();
