@@ -214,17 +214,7 @@ impl TabulatedNdf {
             if total <= 0.0 {
                 return self.lambda_rad;
             }
-            let target = energy.clamp(0.0, 1.0) as f64 * total;
-            let k = cum
-                .partition_point(|&c| c < target)
-                .clamp(1, NDF_SAMPLES - 1);
-            let (c0, c1) = (cum[k - 1], cum[k]);
-            let f = if c1 > c0 {
-                (target - c0) / (c1 - c0)
-            } else {
-                0.0
-            };
-            (((k - 1) as f64 + f) * step) as f32
+            angle_at_cumulative(&cum, energy.clamp(0.0, 1.0) as f64 * total, step) as f32
         })
     }
 
@@ -337,18 +327,20 @@ fn energy_angle(d: &dyn Fn(f32) -> f32, lim: f32, energy: f32) -> f32 {
     if acc <= 0.0 {
         return lim;
     }
-    let target = energy as f64 * acc;
-    let k = cum.partition_point(|&c| c < target);
-    if k == 0 {
-        return 0.0;
-    }
+    angle_at_cumulative(&cum, energy.clamp(0.0, 1.0) as f64 * acc, h) as f32
+}
+
+/// The angle where a cumulative energy `cum` (non-decreasing, `cum[0] = 0`, sample `k` at
+/// angle `k step`) reaches `target`, linear between samples; 0 where `target` is 0.
+fn angle_at_cumulative(cum: &[f64], target: f64, step: f64) -> f64 {
+    let k = cum.partition_point(|&c| c < target).clamp(1, cum.len() - 1);
     let (c0, c1) = (cum[k - 1], cum[k]);
     let f = if c1 > c0 {
         (target - c0) / (c1 - c0)
     } else {
         0.0
     };
-    (((k - 1) as f64 + f) * h) as f32
+    ((k - 1) as f64 + f) * step
 }
 
 /// The minimiser of a unimodal `f` on `[a, b]` by `iterations` golden-section steps (the

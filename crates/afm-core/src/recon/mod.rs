@@ -2618,7 +2618,8 @@ impl<'a> Solver<'a> {
     /// [`footprint`]: where every point of `rec` is diffuse-only and
     /// [`Params::footprint_samples_per_axis`] is not 0, its diffuse albedos solved jointly
     /// over the pixel footprints of their observations (`mesh` is the traces' mesh; `cap`
-    /// the observations per point the last albedo fit used, 0 for all), the maps rebuilt.
+    /// the observations per point the last albedo fit used, 0 for all), and its diffuse
+    /// albedo map updated.
     /// Otherwise `rec` as it is and `None`.
     pub fn footprint_albedos(
         &self,
@@ -2635,12 +2636,8 @@ impl<'a> Solver<'a> {
         }
         let t = Instant::now();
         let tr = self.traces;
-        let Reconstruction {
-            mut checkpoint,
-            edges,
-            ..
-        } = rec;
-        let ck = &mut checkpoint;
+        let mut rec = rec;
+        let ck = &mut rec.checkpoint;
         let env = Lighting::new(Self::lighting_map(ck));
         let min_cos = self.params.diffuse_only_min_cos_view;
         let solve: Vec<bool> = ck.points.iter().map(|p| p.seen).collect();
@@ -2665,9 +2662,12 @@ impl<'a> Solver<'a> {
             footprint::solve_diffuse_albedos(tr, mesh, &env, &frames, &solve, &mut rho_d, s, |n| {
                 self.progress.advance(n as u64)
             });
-        for (ps, d) in ck.points.iter_mut().zip(&rho_d) {
+        // Only the diffuse albedos change; the other maps (the confidence included, which
+        // is 0 without a specular share) stay as [`Solver::maps_of`] made them.
+        for (p, (ps, d)) in ck.points.iter_mut().zip(&rho_d).enumerate() {
             if ps.seen {
                 ps.rho_d = d.to_array();
+                rec.maps.diffuse_albedo[tr.points.map_index[p] as usize] = ps.rho_d;
             }
         }
         self.progress.message(&format!(
@@ -2685,7 +2685,7 @@ impl<'a> Solver<'a> {
             stats.seconds_solve
         ));
         ck.seconds.albedo += t.elapsed().as_secs_f64();
-        (self.reconstruction(checkpoint, edges), Some(stats))
+        (rec, Some(stats))
     }
 
     /// The result maps of a checkpoint. A final albedo fit under the final lighting makes
