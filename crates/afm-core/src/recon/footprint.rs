@@ -22,12 +22,13 @@
 //! squares per channel, by conjugate gradients on the normal equations started from the
 //! per-point fits and damped towards them ([`DAMPING`]), projected onto `rho >= 0` at the
 //! end, and kept where they explain the observations clearly better ([`MIN_GAIN`]). The
-//! observations are those the per-point fit uses ([`Solver::albedo_stage`]'s
+//! observations are those the per-point fit uses ([`crate::recon::Solver::albedo_stage`]'s
 //! thinning to `densify_observations`, then [`albedo::frontal_views`]).
 //!
 //! Only the diffuse-only case is solved this way: with a specular term every entry of
-//! `W_pq(f)` would need the specular trace of the neighbour `q` at that frame as well,
-//! about nine times the cost of the per-point fit.
+//! `W_pq(f)` would need the specular trace of the neighbour `q` at that frame as well, about
+//! ten lobe integrals per row where the per-point fit needs one (rows on one frame subset
+//! shared by all points would bring that near one; not tried).
 
 use glam::{Mat3, Mat4, Vec3};
 use rayon::prelude::*;

@@ -310,8 +310,8 @@ pub struct Params {
     /// Where every point is diffuse-only, the diffuse albedos are solved once more at the
     /// end, jointly over neighbouring points with each observation modelled as the pixel
     /// footprint it is ([`footprint`]; not in the paper): the atlas's interpolation averaged
-    /// over this many samples per pixel axis (odd), then the trace's bilinear taps. 0 keeps
-    /// the per-point fits. Measured in docs/measurements.md. Checkpoints written before this
+    /// over this many samples per pixel axis (at most 9), then the trace's bilinear taps. 0
+    /// keeps the per-point fits. Measured in docs/measurements.md. Checkpoints written before this
     /// key ran with 0.
     #[serde(default)]
     pub footprint_samples_per_axis: u32,
