@@ -196,8 +196,8 @@ fn facing_points(traces: &TraceSet, pose: Mat4) -> Vec<bool> {
 /// `rho_d` holds the per-point fits on entry (the start and the damping's target; points
 /// with `solve[p]` false are held there) and the solved albedos on return, where the
 /// solve lowered the residual by at least [`MIN_GAIN`] (`kept`); otherwise it is left as
-/// it was. `frames[p]` are
-/// the frames whose observations of point `p` enter (empty for points not solved).
+/// it was. `frames[p]` are the frames whose observations of point `p` enter, in increasing
+/// order (empty for points not solved).
 pub fn solve_diffuse_albedos(
     traces: &TraceSet,
     mesh: &Mesh,
