@@ -183,7 +183,11 @@ impl<'a> PointInterpolator<'a> {
 /// towards it: a sample on the visible surface next to the silhouette interpolates only the
 /// points that face the camera (weights renormalised), or its hidden neighbours would darken
 /// it.
-fn facing_points(points: &SurfacePoints, camera: &Camera, object_to_world: Mat4) -> Vec<bool> {
+pub(crate) fn facing_points(
+    points: &SurfacePoints,
+    camera: &Camera,
+    object_to_world: Mat4,
+) -> Vec<bool> {
     let rot = rotation_of(object_to_world);
     (0..points.len())
         .map(|p| {

@@ -316,19 +316,20 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
     let edges = ck
         .edges_map()
         .unwrap_or_else(|| afm_core::cubemap::CubeMap::new(8));
-    let rec = match &solve_traces {
+    // The final pass and the footprint solve run over every point: the alternation's
+    // solver where it had them all, else one over the whole trace set. `cap` is the
+    // observations per point the final albedo fit used.
+    let dense;
+    let (full, rec, cap) = match &solve_traces {
         Some(_) => {
             stages.start("densifying");
-            Solver::new(&traces, params.clone(), &bars).densify(&ck, &subset, edges)
+            dense = Solver::new(&traces, params.clone(), &bars);
+            let rec = dense.densify(&ck, &subset, edges);
+            (&dense, rec, params.densify_observations)
         }
-        None => solver.finish(ck, edges),
+        None => (&solver, solver.finish(ck, edges), 0),
     };
     // A diffuse-only object's albedos over the pixel footprints of their observations.
-    let cap = match &solve_traces {
-        Some(_) => params.densify_observations,
-        None => 0,
-    };
-    let full = Solver::new(&traces, params.clone(), &bars);
     if full.footprint_applies(&rec.checkpoint) {
         stages.start("pixel footprints");
     }

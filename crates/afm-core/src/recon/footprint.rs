@@ -30,7 +30,7 @@
 //! ten lobe integrals per row where the per-point fit needs one (rows on one frame subset
 //! shared by all points would bring that near one; not tried).
 
-use glam::{Mat3, Mat4, Vec3};
+use glam::Vec3;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -39,7 +39,7 @@ use crate::mesh::Mesh;
 use crate::raster::{rasterize, GBuffer};
 use crate::recon::albedo;
 use crate::recon::traces::TraceSet;
-use crate::render::PointInterpolator;
+use crate::render::{facing_points, PointInterpolator};
 
 /// Weight of the damping towards the per-point fits, relative to each point's own diagonal
 /// of the normal equations: small enough to leave the data in charge, large enough that a
@@ -181,17 +181,6 @@ fn sample_weights(
     });
 }
 
-fn facing_points(traces: &TraceSet, pose: Mat4) -> Vec<bool> {
-    let rot = Mat3::from_mat4(pose);
-    let cam = traces.camera;
-    (0..traces.n_points())
-        .map(|q| {
-            let pw = pose.transform_point3(traces.points.position_object[q]);
-            (rot * traces.points.normal_object[q]).dot(cam.direction_to_camera(pw)) > 0.0
-        })
-        .collect()
-}
-
 /// Solves the diffuse albedos of every point jointly under `lighting` (module docs).
 /// `rho_d` holds the per-point fits on entry (the start and the damping's target; points
 /// with `solve[p]` false are held there) and the solved albedos on return, where the
@@ -225,7 +214,7 @@ pub fn solve_diffuse_albedos(
                 let pose = traces.poses[f];
                 (
                     rasterize(mesh, pose, &traces.camera, samples_per_axis),
-                    facing_points(traces, pose),
+                    facing_points(&traces.points, &traces.camera, pose),
                 )
             })
             .collect();
@@ -650,7 +639,7 @@ mod tests {
         let (mesh, traces, _, _) = diffuse_capture(4);
         let pose = traces.poses[1];
         let gbuf = rasterize(&mesh, pose, &traces.camera, 3);
-        let facing = facing_points(&traces, pose);
+        let facing = facing_points(&traces.points, &traces.camera, pose);
         let interp = PointInterpolator::new(&mesh, &traces.points);
         let (mut scratch, mut wts) = (Vec::new(), Vec::new());
         // The image centre lies well inside the sphere's disc.
