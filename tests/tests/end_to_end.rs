@@ -340,11 +340,11 @@ fn a_glossy_sphere_solved_on_a_quarter_of_its_points_densifies_within_ten_percen
     assert!(err < 0.10, "relit error {err}");
 }
 
-/// What the small end-to-end capture must stay below. It reaches 20.8% with the
-/// refinement's `E_s` at 64 texels per edge (`refine_max_n`), 18.5% at the former 32: on
-/// this 64-pixel capture the finer lighting costs what it gains on the 256-pixel one
-/// (18.8% to 17.4%).
-const RELIT_ERROR_BOUND: f64 = 0.22;
+/// What the small end-to-end capture must stay below. It reaches 15.9% since the traces
+/// leave out views with `n . v < 0.2` and the lighting walk is guarded (`min_cos_view`,
+/// `walk_guard`); it was 20.8% with the refinement's `E_s` at 64 texels per edge
+/// (`refine_max_n`) before them, 18.5% at the former 32.
+const RELIT_ERROR_BOUND: f64 = 0.19;
 
 #[test]
 fn a_capture_without_motion_is_refused_with_a_reason() {

@@ -127,9 +127,14 @@ fn checkpoint_path(out: &Path) -> PathBuf {
     out.join("checkpoint.json")
 }
 
-/// Loads a capture, its mesh and the traces of the `--points` point set.
-pub fn load_traces(capture: &Path, points: &str) -> anyhow::Result<(Capture, TraceSet)> {
-    let (capture, _, traces) = load_capture_traces(capture, points)?;
+/// Loads a capture, its mesh and the traces of the `--points` point set, sampled at the
+/// views with `n . v >= min_cos_view` (`Params::min_cos_view`).
+pub fn load_traces(
+    capture: &Path,
+    points: &str,
+    min_cos_view: f32,
+) -> anyhow::Result<(Capture, TraceSet)> {
+    let (capture, _, traces) = load_capture_traces(capture, points, min_cos_view)?;
     Ok((capture, traces))
 }
 
@@ -137,6 +142,7 @@ pub fn load_traces(capture: &Path, points: &str) -> anyhow::Result<(Capture, Tra
 pub fn load_capture_traces(
     capture: &Path,
     points: &str,
+    min_cos_view: f32,
 ) -> anyhow::Result<(Capture, Mesh, TraceSet)> {
     let capture = Capture::load(capture)?;
     let mesh = Mesh::load(&capture.mesh_path()).with_context(|| {
@@ -157,7 +163,7 @@ pub fn load_capture_traces(
         );
     }
     let bar = progress(capture.frames.len(), "traces");
-    let traces = TraceSet::from_capture(&capture, &mesh, set, |_| bar.inc(1))?;
+    let traces = TraceSet::from_capture(&capture, &mesh, set, min_cos_view, |_| bar.inc(1))?;
     bar.finish_and_clear();
     Ok((capture, mesh, traces))
 }
@@ -199,7 +205,6 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
             bail!("--lighting {spec}: the lighting is black everywhere");
         }
     }
-    let (capture, mesh, traces) = load_capture_traces(&a.capture, &a.points)?;
     let mut params = load_params(
         a.params.as_deref(),
         Params {
@@ -226,6 +231,7 @@ pub fn run(a: ReconstructArgs) -> anyhow::Result<()> {
     if let Some(n) = a.iterations {
         params.iterations = n;
     }
+    let (capture, mesh, traces) = load_capture_traces(&a.capture, &a.points, params.min_cos_view)?;
     let observations = traces.valid.iter().filter(|v| **v).count();
     eprintln!(
         "{} points x {} frames, {observations} observations ({:.0} MiB of traces)",

@@ -116,7 +116,8 @@ fn oracle_cmd(a: OracleArgs) -> anyhow::Result<()> {
     let px: Vec<Vec3> = img.data.iter().map(|v| Vec3::from_array(*v)).collect();
     let lighting = CubeMap::from_horizontal_cross(img.width as usize, img.height as usize, &px)
         .with_context(|| format!("{}: not a horizontal cube cross", cross_path.display()))?;
-    let (_capture, traces) = load_traces(&a.capture, &a.points)?;
+    let params = load_params(a.params.as_deref(), Params::default())?;
+    let (_capture, traces) = load_traces(&a.capture, &a.points, params.min_cos_view)?;
     if traces.points.layout != truth.layout {
         bail!(
             "--points {} gives the layout {:?}, but the truth in {} has {:?}",
@@ -127,11 +128,7 @@ fn oracle_cmd(a: OracleArgs) -> anyhow::Result<()> {
         );
     }
     let bars = Bars::new();
-    let solver = Solver::new(
-        &traces,
-        load_params(a.params.as_deref(), Params::default())?,
-        &bars,
-    );
+    let solver = Solver::new(&traces, params, &bars);
     let (rows, given) = oracle::run(
         &solver,
         &truth,

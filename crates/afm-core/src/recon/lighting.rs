@@ -83,6 +83,18 @@ pub struct WalkParams {
     /// Texels per edge of the cube map on which the joint presolve integrates irradiance
     /// (the cosine is taken at its texel centres; at most the level's own).
     pub presolve_diffuse_n: usize,
+    /// Keep a channel's presolved lighting where Algorithm 1 raised the joint objective
+    /// (not in the paper). The walk holds the diffuse part at the presolved lighting, but
+    /// every texel it moves changes the irradiance too; where the specular signal is a small
+    /// share of the radiance, its steps raise the whole residual many times over (a
+    /// `rho_s / rho_d` 0.05 sphere given its true materials: relative residual 0.0011
+    /// presolved, 0.022 after the walk, at every level). Checked per channel and level on
+    /// eq. 16 with the diffuse part in the residual (the joint presolve's data term, the
+    /// prior unsmoothed, no minimum-intensity term), only where the presolve is joint
+    /// ([`Self::presolve_diffuse`]). Measured in docs/measurements.md. Checkpoints written
+    /// before this key ran without it.
+    #[serde(default)]
+    pub walk_guard: bool,
 }
 
 /// The descent method of the presolve that precedes Algorithm 1.
@@ -116,6 +128,7 @@ impl Default for WalkParams {
             presolve_rounds: 3,
             presolve_diffuse: true,
             presolve_diffuse_n: 8,
+            walk_guard: true,
         }
     }
 }
@@ -308,6 +321,10 @@ pub struct LevelStats {
     pub objective_after: f64,
     pub accepted: u64,
     pub final_quantum: f32,
+    /// Channels whose presolved lighting was kept because the walk raised the joint
+    /// objective ([`WalkParams::walk_guard`]).
+    #[serde(default)]
+    pub walk_reverted: usize,
 }
 
 /// Face-local 4-neighbours of every texel (across seams through the adjacent face).
@@ -563,6 +580,8 @@ impl LightingProblem {
         if params.presolve_method == Presolve::IrlsCg {
             (e0, res0) = self.presolve_irls_rgb(e0, res0, params);
         }
+        let guard = params.walk_guard && params.presolve_diffuse && self.diffuse.is_some();
+        let presolved = guard.then(|| e0.clone());
         let starts: Vec<(usize, Vec<f32>, Vec<f32>)> = e0
             .into_iter()
             .zip(res0)
@@ -587,18 +606,70 @@ impl LightingProblem {
                 )
             })
             .collect();
+        let mut walked: [Vec<f32>; 3] = Default::default();
         for (c, (e, b, a, acc, q)) in channels.into_iter().enumerate() {
-            for (k, v) in e.into_iter().enumerate() {
-                out.data[k][c] = v;
-            }
+            walked[c] = e;
             before += b / 3.0;
             after += a / 3.0;
             stats.accepted += acc;
             stats.final_quantum = stats.final_quantum.max(q);
         }
+        if let Some(presolved) = presolved {
+            let f_walked = self.joint_objective(&walked, params);
+            let f_presolved = self.joint_objective(&presolved, params);
+            for (c, e) in presolved.into_iter().enumerate() {
+                if f_presolved[c] < f_walked[c] {
+                    walked[c] = e;
+                    stats.walk_reverted += 1;
+                }
+            }
+        }
+        for (c, e) in walked.into_iter().enumerate() {
+            for (k, v) in e.into_iter().enumerate() {
+                out.data[k][c] = v;
+            }
+        }
         stats.objective_before = before;
         stats.objective_after = after;
         (out, stats)
+    }
+
+    /// `sum w y_s^2` of channel `c`: what eq. 16's data term is divided by.
+    fn specular_energy(&self, c: usize) -> f64 {
+        self.obs
+            .iter()
+            .map(|o| (o.weight * o.specular_observed[c] * o.specular_observed[c]) as f64)
+            .sum::<f64>()
+            .max(1e-30)
+    }
+
+    /// Eq. 16 per channel with the diffuse part in the residual, as the joint presolve fits
+    /// it (data normalised by the specular signal), the prior unsmoothed; for
+    /// [`WalkParams::walk_guard`]. Needs the diffuse operator.
+    fn joint_objective(&self, e: &[Vec<f32>; 3], p: &WalkParams) -> [f64; 3] {
+        let Some(d) = self.diffuse.as_ref() else {
+            return [f64::INFINITY; 3];
+        };
+        let e3: Vec<[f32; 3]> = (0..e[0].len())
+            .map(|k| [e[0][k], e[1][k], e[2][k]])
+            .collect();
+        let specular = self.apply_rgb(&e3);
+        let diffuse = d.apply_rgb(&e3);
+        let w: Vec<f32> = self.obs.iter().map(|o| o.weight).collect();
+        std::array::from_fn(|c| {
+            let z = self.specular_energy(c);
+            let res: Vec<f32> = self
+                .obs
+                .iter()
+                .zip(specular.iter().zip(&diffuse))
+                .map(|(o, (s, d))| o.observed[c] - s[c] - d[c])
+                .collect();
+            let k_texels = e[c].len();
+            let mean_e = (e[c].iter().map(|v| *v as f64).sum::<f64>() / k_texels as f64).max(1e-12);
+            let prior_scale = p.lambda as f64 / (k_texels as f64 * mean_e.powf(p.exponent as f64));
+            let (data, prior) = self.data_and_prior(&e[c], &res, &w, z, p.exponent, 0.0);
+            data + prior * prior_scale
+        })
     }
 
     /// Eq. 16's data term `sum w r^2 / z` and its prior `sum_{m, 4 neighbours}
@@ -818,14 +889,7 @@ impl LightingProblem {
         let w: Vec<f32> = self.obs.iter().map(|o| o.weight).collect();
         let diffuse = self.diffuse.as_ref().filter(|_| p.presolve_diffuse);
         // Normalised by the specular signal either way, so that lambda keeps its weight.
-        let z: [f64; 3] = std::array::from_fn(|c| {
-            self.obs
-                .iter()
-                .zip(&w)
-                .map(|(o, wi)| (wi * o.specular_observed[c] * o.specular_observed[c]) as f64)
-                .sum::<f64>()
-                .max(1e-30)
-        });
+        let z: [f64; 3] = std::array::from_fn(|c| self.specular_energy(c));
         let y: [Vec<f32>; 3] = std::array::from_fn(|c| match diffuse {
             Some(_) => self.obs.iter().map(|o| o.observed[c]).collect(),
             None => self.obs.iter().map(|o| o.specular_observed[c]).collect(),
@@ -1093,12 +1157,7 @@ impl LightingProblem {
         let k_texels = e.len();
         let w: Vec<f32> = self.obs.iter().map(|o| o.weight).collect();
         let rho: Vec<f32> = self.rho_s.iter().map(|r| r[c]).collect();
-        let z: f64 = self
-            .obs
-            .iter()
-            .map(|o| (o.weight * o.specular_observed[c] * o.specular_observed[c]) as f64)
-            .sum::<f64>()
-            .max(1e-30);
+        let z = self.specular_energy(c);
         let mean_e = (e.iter().map(|v| *v as f64).sum::<f64>() / k_texels as f64).max(1e-12) as f32;
         // Column sums of w k^2 do not change during the walk.
         let s2: Vec<f64> = (0..k_texels)
@@ -1309,11 +1368,21 @@ mod tests {
 
     /// The studio map at `n`, its lighting, and one glossy GGX material without diffuse.
     fn glossy_under_studio(n: usize, roughness: f32) -> (CubeMap, Lighting, Vec<Microfacet>) {
+        under_studio(n, 0.0, 20.0, roughness)
+    }
+
+    /// The procedural studio at `n` texels per edge and one grey GGX material.
+    fn under_studio(
+        n: usize,
+        rho_d: f32,
+        rho_s: f32,
+        roughness: f32,
+    ) -> (CubeMap, Lighting, Vec<Microfacet>) {
         let truth = Procedural::Studio.to_cubemap(n);
         let lighting = Lighting::new(truth.clone());
         let mats = vec![Microfacet::new(
-            Vec3::ZERO,
-            Vec3::splat(20.0),
+            Vec3::splat(rho_d),
+            Vec3::splat(rho_s),
             TabulatedNdf::ggx(roughness),
         )];
         (truth, lighting, mats)
@@ -1534,13 +1603,7 @@ mod tests {
         // start whose low frequencies are wrong: fitted to the specular share alone, the
         // lighting is free to leave the irradiance wrong; the joint fit must repair it.
         let n = 16;
-        let truth = Procedural::Studio.to_cubemap(n);
-        let lighting = Lighting::new(truth.clone());
-        let mats = vec![Microfacet::new(
-            Vec3::splat(0.5),
-            Vec3::splat(2.0),
-            TabulatedNdf::ggx(0.1),
-        )];
+        let (truth, lighting, mats) = under_studio(n, 0.5, 2.0, 0.1);
         let mut obs = observations(&lighting, &mats[0], 2000, 13);
         let mut start = truth.clone();
         let geo = CubeGeometry::new(n);
@@ -1592,6 +1655,57 @@ mod tests {
         assert!(
             joint < 0.5 * alone,
             "joint {joint} vs specular only {alone}"
+        );
+    }
+
+    #[test]
+    fn the_walk_guard_keeps_the_presolved_lighting_of_a_nearly_diffuse_surface() {
+        // A surface whose specular signal is a tiny share of its radiance (rho_s 0.025 at
+        // F(0) = 1.7%): Algorithm 1 fits that share with the diffuse part held, and every
+        // step it takes moves the irradiance by more. Scored against the observations
+        // themselves, evaluated by the forward model at each solved lighting.
+        let n = 16;
+        let (truth, lighting, mats) = under_studio(n, 0.5, 0.025, 0.1);
+        let obs = observations(&lighting, &mats[0], 1500, 17);
+        let geo = CubeGeometry::new(n);
+        let mean = truth.integral(&geo) / (4.0 * std::f32::consts::PI);
+        let start = CubeMap::constant(n, mean);
+        let residual = |m: &CubeMap| -> f64 {
+            let l = Lighting::new(m.clone());
+            let (mut num, mut den) = (0.0f64, 0.0f64);
+            for o in &obs {
+                let p = Prefiltered::eval_one(&l, &mats[0], o.normal_world, o.view_world);
+                num += (p - o.observed).length_squared() as f64;
+                den += o.observed.length_squared() as f64;
+            }
+            (num / den).sqrt()
+        };
+        let solve = |guard: bool, quantum: f32| {
+            let problem = LightingProblem::new(n, obs.clone(), &mats).with_diffuse(&mats, 8);
+            let params = WalkParams {
+                iterations: 4,
+                quantum,
+                walk_guard: guard,
+                presolve_rounds: 6,
+                presolve_iterations: 40,
+                ..Default::default()
+            };
+            problem.solve(&start, &params, 0.05, 1)
+        };
+        let (presolved, _) = solve(false, 0.0);
+        let (walked, _) = solve(false, WalkParams::default().quantum);
+        let (guarded, stats) = solve(true, WalkParams::default().quantum);
+        let (r_pre, r_walk, r_guard) =
+            (residual(&presolved), residual(&walked), residual(&guarded));
+        eprintln!("residual: presolved {r_pre}, walked {r_walk}, guarded {r_guard}; {stats:?}");
+        assert!(
+            r_walk > 1.5 * r_pre,
+            "the unguarded walk must raise the residual here: {r_walk} against {r_pre} presolved"
+        );
+        assert!(stats.walk_reverted > 0, "{stats:?}");
+        assert!(
+            r_guard <= r_pre * 1.000_001,
+            "guarded {r_guard} against presolved {r_pre} (walked {r_walk})"
         );
     }
 }

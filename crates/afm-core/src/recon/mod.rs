@@ -301,6 +301,17 @@ pub struct Params {
     /// docs/measurements.md. Checkpoints written before this key ran with 0.
     #[serde(default)]
     pub diffuse_only_min_cos_view: f32,
+    /// Views with `n . v` below this are not sampled into the traces at all (not in the
+    /// paper; [`traces::MIN_COS_VIEW`], 0.2). Near the silhouette a pixel spans a long strip
+    /// of surface and a range of normals, and a point's sample mixes them; between 0.1 (the
+    /// former cut) and 0.2 lay 98% of the forward model's residual at the truth on a nearly
+    /// diffuse sphere, and the lighting solve and the selection fitted it. The twenty
+    /// `studio.exr` spheres 12.1% to 9.3% (7.8% with [`lighting::WalkParams::walk_guard`]);
+    /// the Fresnel rise those views carry is lost (a 48x48-point procedural-studio
+    /// patchwork 15.6% to 19.0% with both). Measured in docs/measurements.md. The CLI
+    /// samples the traces with it; checkpoints written before this key ran with 0.1.
+    #[serde(default = "legacy_min_cos_view")]
+    pub min_cos_view: f32,
     /// Where that selection drops the specular term, the lighting is fitted to the
     /// diffuse observations as a non-negative cube map of this many texels per edge
     /// ([`diffuse_lighting`]; not in the paper; 0 keeps the lighting the initialisation
@@ -404,6 +415,11 @@ fn default_one_iteration() -> usize {
     1
 }
 
+/// `min_cos_view` of checkpoints made before the key.
+fn legacy_min_cos_view() -> f32 {
+    0.1
+}
+
 fn default_two() -> usize {
     2
 }
@@ -496,6 +512,7 @@ impl Default for Params {
             min_observations: 8,
             monotone_materials: true,
             diffuse_only_min_cos_view: 0.5,
+            min_cos_view: traces::MIN_COS_VIEW,
             diffuse_only_lighting_n: 8,
             footprint_samples_per_axis: 3,
             solve_points: 1024,
@@ -694,6 +711,18 @@ pub fn check_solvable(traces: &TraceSet, params: &Params) -> crate::Result<()> {
     if !(w.is_finite() && w > 0.0) {
         return Err(crate::Error::invalid(format!(
             "the parameter init_lighting_widening is {w}; it must be a finite positive factor (1 leaves the first NDFs as they are)"
+        )));
+    }
+    let c = params.min_cos_view;
+    if !(c.is_finite() && c < 0.9) {
+        return Err(crate::Error::invalid(format!(
+            "the parameter min_cos_view is {c}; it must be a finite n . v below 0.9 (0.2 by default)"
+        )));
+    }
+    if (traces.min_cos_view - c).abs() > 0.0 {
+        return Err(crate::Error::invalid(format!(
+            "the traces were sampled at n . v >= {} but the parameter min_cos_view is {c}",
+            traces.min_cos_view
         )));
     }
     let s = params.footprint_samples_per_axis;
@@ -2779,7 +2808,13 @@ mod tests {
         assert!(!with(&|p| p.refine_observations = 40));
         assert!(!with(&|p| p.solve_points = 500));
         assert!(!with(&|p| p.refine_pool_neighbours = 4));
+        assert!(!with(&|p| p.min_cos_view = 0.1));
         assert_eq!(ck.edges_map(), None);
+        // Checkpoints from before the trace cut was a key sampled at 0.1.
+        let mut json = serde_json::to_value(Params::default()).unwrap();
+        json.as_object_mut().unwrap().remove("min_cos_view");
+        let old: Params = serde_json::from_value(json).unwrap();
+        assert_eq!(old.min_cos_view, 0.1);
     }
 
     #[test]

@@ -15,9 +15,13 @@ use crate::raster::{point_visible, rasterize};
 use glam::{Mat3, Mat4, Vec3};
 use rayon::prelude::*;
 
-/// Points that face the camera more obliquely than this (`n . v`) are not sampled: their
-/// footprint spans many texels and their pixels mix with the silhouette.
-pub const MIN_COS_VIEW: f32 = 0.1;
+/// Points that face the camera more obliquely than this (`n . v`) are not sampled by
+/// default ([`TraceSet::with_min_cos_view`], `Params::min_cos_view`): their footprint spans
+/// many texels and their pixels mix with the silhouette. Between 0.1 (the former cut) and
+/// 0.2 lay most of the forward model's residual at the truth: 98% of it on a nearly
+/// diffuse sphere (relative residual 0.00141 to 0.00003 without them) and 76% on a
+/// 48x48-point patchwork (0.028 to 0.0068); docs/measurements.md.
+pub const MIN_COS_VIEW: f32 = 0.2;
 
 /// The observations of every point in every frame.
 #[derive(Clone, Debug)]
@@ -31,6 +35,8 @@ pub struct TraceSet {
     pub radiance: Vec<Vec3>,
     /// Whether `radiance[p * frames + f]` is an observation.
     pub valid: Vec<bool>,
+    /// Views with `n . v` below this are not sampled (default [`MIN_COS_VIEW`]).
+    pub min_cos_view: f32,
 }
 
 impl TraceSet {
@@ -45,7 +51,15 @@ impl TraceSet {
             rotations,
             radiance: vec![Vec3::ZERO; n],
             valid: vec![false; n],
+            min_cos_view: MIN_COS_VIEW,
         }
+    }
+
+    /// The same empty set, sampling only views with `n . v >= min_cos_view` (call before
+    /// sampling; a value below 0 samples every view that faces the camera at all).
+    pub fn with_min_cos_view(mut self, min_cos_view: f32) -> TraceSet {
+        self.min_cos_view = min_cos_view;
+        self
     }
 
     /// The traces of the points `idx` (increasing) only.
@@ -64,6 +78,7 @@ impl TraceSet {
             rotations: self.rotations.clone(),
             radiance,
             valid,
+            min_cos_view: self.min_cos_view,
         }
     }
 
@@ -158,7 +173,7 @@ impl TraceSet {
             .map(|p| {
                 let pw = self.position_world(p, f);
                 let nw = self.normal_world(p, f);
-                if nw.dot(cam.direction_to_camera(pw)) < MIN_COS_VIEW {
+                if nw.dot(cam.direction_to_camera(pw)) < self.min_cos_view {
                     return None;
                 }
                 let px = point_visible(&gbuf, &cam, pw, nw)?;
@@ -198,15 +213,16 @@ impl TraceSet {
     }
 
     /// Reads every frame of `capture` (decoded per its colour encoding and exposure) and
-    /// samples the points' traces.
+    /// samples the points' traces at the views with `n . v >= min_cos_view`.
     pub fn from_capture(
         capture: &Capture,
         mesh: &Mesh,
         points: SurfacePoints,
+        min_cos_view: f32,
         mut progress: impl FnMut(usize),
     ) -> crate::Result<TraceSet> {
         let poses: Vec<Mat4> = capture.frames.iter().map(|f| f.object_to_world).collect();
-        let mut set = TraceSet::new(points, capture.camera, poses);
+        let mut set = TraceSet::new(points, capture.camera, poses).with_min_cos_view(min_cos_view);
         // Decode a few frames in parallel, sample them in order (deterministic).
         let nf = set.n_frames();
         let chunk = rayon::current_num_threads().max(1) * 2;
@@ -226,5 +242,70 @@ impl TraceSet {
             f0 = f1;
         }
         Ok(set)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One frame of a sphere under an orthographic camera, every pixel a valid white.
+    fn sampled(min_cos_view: f32) -> TraceSet {
+        let mesh = Mesh::uv_sphere(1.0, 24, 48);
+        let camera =
+            Camera::look_at_orthographic(Vec3::new(0.0, 0.0, 5.0), Vec3::ZERO, 96, 96, 2.3);
+        let points = SurfacePoints::uv_atlas(&mesh, 32, 32).unwrap();
+        let mut set =
+            TraceSet::new(points, camera, vec![Mat4::IDENTITY]).with_min_cos_view(min_cos_view);
+        let px = (camera.width * camera.height) as usize;
+        set.sample_one_frame(&mesh, 0, &vec![Vec3::ONE; px], &vec![true; px]);
+        set
+    }
+
+    #[test]
+    fn views_more_oblique_than_the_cut_are_not_sampled() {
+        let strict = sampled(MIN_COS_VIEW);
+        let loose = sampled(0.05);
+        let cos = |s: &TraceSet, p: usize| s.normal_world(p, 0).dot(s.view_world(p, 0));
+        let (mut n_strict, mut n_loose, mut between) = (0, 0, 0);
+        for p in 0..strict.n_points() {
+            if strict.valid[p] {
+                n_strict += 1;
+                assert!(
+                    cos(&strict, p) >= MIN_COS_VIEW - 1e-6,
+                    "point {p}: {}",
+                    cos(&strict, p)
+                );
+                assert!(
+                    loose.valid[p],
+                    "point {p} is sampled at the strict cut only"
+                );
+            }
+            if loose.valid[p] {
+                n_loose += 1;
+                assert!(cos(&loose, p) >= 0.05 - 1e-6);
+                if cos(&loose, p) < MIN_COS_VIEW {
+                    between += 1;
+                }
+            }
+        }
+        // The band between the two cuts is exactly what the strict set lacks.
+        assert!(n_strict > 100, "{n_strict} sampled");
+        assert_eq!(n_loose - n_strict, between);
+        assert!(between > 0);
+        assert_eq!(strict.subset(&[0, 1]).min_cos_view, MIN_COS_VIEW);
+        // A reconstruction whose key disagrees with how its traces were sampled is refused.
+        let params = crate::recon::Params {
+            min_cos_view: 0.05,
+            ..Default::default()
+        };
+        let err = crate::recon::check_solvable(&strict, &params)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("min_cos_view is 0.05"), "{err}");
+        assert!(crate::recon::check_solvable(&loose, &params)
+            .unwrap_err()
+            .to_string()
+            .contains("frames"));
     }
 }
