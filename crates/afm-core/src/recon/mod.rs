@@ -719,7 +719,7 @@ pub fn check_solvable(traces: &TraceSet, params: &Params) -> crate::Result<()> {
             "the parameter min_cos_view is {c}; it must be a finite n . v below 0.9 (0.2 by default)"
         )));
     }
-    if (traces.min_cos_view - c).abs() > 0.0 {
+    if traces.min_cos_view != c {
         return Err(crate::Error::invalid(format!(
             "the traces were sampled at n . v >= {} but the parameter min_cos_view is {c}",
             traces.min_cos_view
