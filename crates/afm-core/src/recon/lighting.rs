@@ -1658,15 +1658,22 @@ mod tests {
         );
     }
 
-    #[test]
-    fn the_walk_guard_keeps_the_presolved_lighting_of_a_nearly_diffuse_surface() {
-        // A surface whose specular signal is a tiny share of its radiance (rho_s 0.025 at
-        // F(0) = 1.7%): Algorithm 1 fits that share with the diffuse part held, and every
-        // step it takes moves the irradiance by more. Scored against the observations
-        // themselves, evaluated by the forward model at each solved lighting.
+    /// One grey GGX 0.1 material under the studio (16 texels per edge), solved from a flat
+    /// start by the presolve alone, by the walk, and by the guarded walk; each lighting's
+    /// relative residual against the observations (the forward model at that lighting).
+    struct GuardCase {
+        r_presolved: f64,
+        r_walked: f64,
+        r_guarded: f64,
+        walked: CubeMap,
+        guarded: CubeMap,
+        stats: LevelStats,
+    }
+
+    fn guard_case(rho_d: f32, rho_s: f32, seed: u64, presolve: (usize, usize)) -> GuardCase {
         let n = 16;
-        let (truth, lighting, mats) = under_studio(n, 0.5, 0.025, 0.1);
-        let obs = observations(&lighting, &mats[0], 1500, 17);
+        let (truth, lighting, mats) = under_studio(n, rho_d, rho_s, 0.1);
+        let obs = observations(&lighting, &mats[0], 1500, seed);
         let geo = CubeGeometry::new(n);
         let mean = truth.integral(&geo) / (4.0 * std::f32::consts::PI);
         let start = CubeMap::constant(n, mean);
@@ -1686,8 +1693,8 @@ mod tests {
                 iterations: 4,
                 quantum,
                 walk_guard: guard,
-                presolve_rounds: 6,
-                presolve_iterations: 40,
+                presolve_rounds: presolve.0,
+                presolve_iterations: presolve.1,
                 ..Default::default()
             };
             problem.solve(&start, &params, 0.05, 1)
@@ -1695,17 +1702,54 @@ mod tests {
         let (presolved, _) = solve(false, 0.0);
         let (walked, _) = solve(false, WalkParams::default().quantum);
         let (guarded, stats) = solve(true, WalkParams::default().quantum);
-        let (r_pre, r_walk, r_guard) =
-            (residual(&presolved), residual(&walked), residual(&guarded));
-        eprintln!("residual: presolved {r_pre}, walked {r_walk}, guarded {r_guard}; {stats:?}");
+        let case = GuardCase {
+            r_presolved: residual(&presolved),
+            r_walked: residual(&walked),
+            r_guarded: residual(&guarded),
+            walked,
+            guarded,
+            stats,
+        };
+        eprintln!(
+            "residual: presolved {}, walked {}, guarded {}; {:?}",
+            case.r_presolved, case.r_walked, case.r_guarded, case.stats
+        );
+        case
+    }
+
+    #[test]
+    fn the_walk_guard_keeps_the_presolved_lighting_of_a_nearly_diffuse_surface() {
+        // A surface whose specular signal is a tiny share of its radiance (rho_s 0.025 at
+        // F(0) = 1.7%): Algorithm 1 fits that share with the diffuse part held, and every
+        // step it takes moves the irradiance by more.
+        let c = guard_case(0.5, 0.025, 17, (6, 40));
+        let (r_pre, r_walk, r_guard) = (c.r_presolved, c.r_walked, c.r_guarded);
         assert!(
             r_walk > 1.5 * r_pre,
             "the unguarded walk must raise the residual here: {r_walk} against {r_pre} presolved"
         );
-        assert!(stats.walk_reverted > 0, "{stats:?}");
+        assert!(c.stats.walk_reverted > 0, "{:?}", c.stats);
         assert!(
             r_guard <= r_pre * 1.000_001,
             "guarded {r_guard} against presolved {r_pre} (walked {r_walk})"
+        );
+    }
+
+    #[test]
+    fn the_walk_guard_keeps_the_walk_where_it_lowers_the_residual() {
+        // The guard's other side: on a glossy surface whose specular signal dominates, the
+        // walk sharpens a short presolve's lighting and lowers the residual against the
+        // observations; a guard that reverted it (or always reverted) fails here.
+        let c = guard_case(0.1, 20.0, 19, (1, 5));
+        let (r_pre, r_walk) = (c.r_presolved, c.r_walked);
+        assert!(
+            r_walk < 0.95 * r_pre,
+            "the walk must lower the residual here: {r_walk} against {r_pre} presolved"
+        );
+        assert_eq!(c.stats.walk_reverted, 0, "{:?}", c.stats);
+        assert_eq!(
+            c.guarded.data, c.walked.data,
+            "the guard changed a walk that helped"
         );
     }
 }
