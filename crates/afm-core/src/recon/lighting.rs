@@ -327,6 +327,17 @@ pub struct LevelStats {
     pub walk_reverted: usize,
 }
 
+/// The mean texel value of `e` and the prior's weight `lambda / (K mean^exponent)` that
+/// makes eq. 16's prior independent of the lighting's scale and texel count.
+fn prior_scale(e: &[f32], p: &WalkParams) -> (f64, f64) {
+    let k_texels = e.len();
+    let mean_e = (e.iter().map(|v| *v as f64).sum::<f64>() / k_texels as f64).max(1e-12);
+    (
+        mean_e,
+        p.lambda as f64 / (k_texels as f64 * mean_e.powf(p.exponent as f64)),
+    )
+}
+
 /// Face-local 4-neighbours of every texel (across seams through the adjacent face).
 fn neighbour_table(geo: &CubeGeometry) -> Vec<[u32; 4]> {
     let n = geo.n;
@@ -664,9 +675,7 @@ impl LightingProblem {
                 .zip(specular.iter().zip(&diffuse))
                 .map(|(o, (s, d))| o.observed[c] - s[c] - d[c])
                 .collect();
-            let k_texels = e[c].len();
-            let mean_e = (e[c].iter().map(|v| *v as f64).sum::<f64>() / k_texels as f64).max(1e-12);
-            let prior_scale = p.lambda as f64 / (k_texels as f64 * mean_e.powf(p.exponent as f64));
+            let (_, prior_scale) = prior_scale(&e[c], p);
             let (data, prior) = self.data_and_prior(&e[c], &res, &w, z, p.exponent, 0.0);
             data + prior * prior_scale
         })
@@ -789,14 +798,8 @@ impl LightingProblem {
         let w: Vec<f32> = self.obs.iter().map(|o| o.weight).collect();
         let rho: Vec<f32> = self.rho_s.iter().map(|r| r[c]).collect();
         let y: Vec<f32> = self.obs.iter().map(|o| o.specular_observed[c]).collect();
-        let z: f64 = y
-            .iter()
-            .zip(&w)
-            .map(|(v, wi)| (wi * v * v) as f64)
-            .sum::<f64>()
-            .max(1e-30);
-        let mean_e = (e.iter().map(|v| *v as f64).sum::<f64>() / k_texels as f64).max(1e-12);
-        let prior_scale = p.lambda as f64 / (k_texels as f64 * mean_e.powf(p.exponent as f64));
+        let z = self.specular_energy(c);
+        let (mean_e, prior_scale) = prior_scale(&e, p);
         let eps2 = (0.01 * mean_e).powi(2);
         let half_p = 0.5 * p.exponent as f64;
         let f_of = |e: &[f32], res: &[f32]| -> f64 {
@@ -935,8 +938,8 @@ impl LightingProblem {
         let mut prior_scale = [0.0f64; 3];
         let mut eps2 = [0.0f64; 3];
         for c in 0..3 {
-            let mean_e = (e[c].iter().map(|v| *v as f64).sum::<f64>() / k_texels as f64).max(1e-12);
-            prior_scale[c] = p.lambda as f64 / (k_texels as f64 * mean_e.powf(p.exponent as f64));
+            let mean_e;
+            (mean_e, prior_scale[c]) = self::prior_scale(&e[c], p);
             eps2[c] = (0.01 * mean_e).powi(2);
         }
         let f_of = |c: usize, e: &[f32], res: &[f32]| -> f64 {

@@ -716,7 +716,8 @@ pub fn check_solvable(traces: &TraceSet, params: &Params) -> crate::Result<()> {
     let c = params.min_cos_view;
     if !(c.is_finite() && c < 0.9) {
         return Err(crate::Error::invalid(format!(
-            "the parameter min_cos_view is {c}; it must be a finite n . v below 0.9 (0.2 by default)"
+            "the parameter min_cos_view is {c}; it must be a finite n . v below 0.9 ({} by default)",
+            traces::MIN_COS_VIEW
         )));
     }
     if traces.min_cos_view != c {
