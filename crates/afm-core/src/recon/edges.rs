@@ -13,17 +13,39 @@
 use crate::cubemap::{luminance, CubeGeometry, CubeMap};
 use glam::{Mat3, Quat, Vec3};
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 
 /// The luminance of a map, as a scalar map stored in all three channels.
 pub fn luminance_map(map: &CubeMap) -> CubeMap {
     map.map(|c| Vec3::splat(luminance(c)))
 }
 
-/// The shock filter of eq. 11, `E <- E - sign(lap E) |grad E| dt`, iterated until no
-/// texel changes by more than `tol` of its value (the paper's 1%) or `max_steps` steps.
-/// `dt` is half the texel angle (a CFL-stable step for unit-speed fronts). Returns the
-/// filtered map and the number of steps.
-pub fn shock_filter(map: &CubeMap, tol: f32, max_steps: usize) -> (CubeMap, usize) {
+/// When the shock filter has converged (§4.1: "until the relative change is below 1%").
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ShockStop {
+    /// The map's relative change in one step (summed over texels).
+    Global,
+    /// Every texel's relative change in one step (older parameter files).
+    #[default]
+    EveryTexel,
+}
+
+/// The shock filter of eq. 11, `E <- E - sign(lap E) |grad E| dt`, iterated until one
+/// step changes the map by less than `tol` (the paper's 1%) or for `max_steps` steps. With
+/// [`ShockStop::Global`] the change is the step's summed absolute change over the map's
+/// summed absolute value (the 1D filter's test, [`crate::recon::init::shock_filter_1d`]);
+/// with [`ShockStop::EveryTexel`] no texel may change by more than `tol` of its value,
+/// which on recovered lightings takes 58-130 steps. The global test depends on how much of
+/// the map lies near an edge: a single step edge changes a 64-texel map by less than 1% in
+/// the first step. `dt` is half the texel angle (a CFL-stable step for unit-speed fronts).
+/// Returns the filtered map and the number of steps.
+pub fn shock_filter(
+    map: &CubeMap,
+    tol: f32,
+    max_steps: usize,
+    stop: ShockStop,
+) -> (CubeMap, usize) {
     let geo = CubeGeometry::new(map.n);
     let mut e = map.clone();
     for step in 1..=max_steps {
@@ -34,17 +56,34 @@ pub fn shock_filter(map: &CubeMap, tol: f32, max_steps: usize) -> (CubeMap, usiz
             .enumerate()
             .map(|(k, (&d, &sa))| shock_step(&e, k, d, sa.sqrt()))
             .collect();
-        // Converged when no texel changes by more than `tol` of its value (texels darker
-        // than 1% of the mean count at that floor, so black regions cannot stall it).
-        let mean = e.data.iter().map(|v| v.element_sum()).sum::<f32>() / (3 * e.len()) as f32;
-        let floor = 0.01 * mean.max(1e-12);
-        let worst = next
-            .iter()
-            .zip(&e.data)
-            .map(|(a, b)| ((*a - *b).abs() / (b.abs() + Vec3::splat(floor))).max_element())
-            .fold(0.0f32, f32::max);
+        let change = match stop {
+            ShockStop::Global => {
+                let moved: f32 = next
+                    .iter()
+                    .zip(&e.data)
+                    .map(|(a, b)| (*a - *b).abs().element_sum())
+                    .sum();
+                let total: f32 = e.data.iter().map(|v| v.abs().element_sum()).sum();
+                if total > 0.0 {
+                    moved / total
+                } else {
+                    0.0
+                }
+            }
+            // No texel may change by more than `tol` of its value (texels darker than 1%
+            // of the mean count at that floor, so black regions cannot stall it).
+            ShockStop::EveryTexel => {
+                let mean =
+                    e.data.iter().map(|v| v.element_sum()).sum::<f32>() / (3 * e.len()) as f32;
+                let floor = 0.01 * mean.max(1e-12);
+                next.iter()
+                    .zip(&e.data)
+                    .map(|(a, b)| ((*a - *b).abs() / (b.abs() + Vec3::splat(floor))).max_element())
+                    .fold(0.0f32, f32::max)
+            }
+        };
         e.data = next;
-        if worst < tol {
+        if change < tol {
             return (e, step);
         }
     }
@@ -82,9 +121,15 @@ fn shock_step(e: &CubeMap, k: usize, d: Vec3, h: f32) -> Vec3 {
 }
 
 /// Blur (`blur_sr` steradians) then shock-filter: the enhanced lighting `E_s`.
-pub fn enhance(map: &CubeMap, blur_sr: f32, tol: f32, max_steps: usize) -> (CubeMap, usize) {
+pub fn enhance(
+    map: &CubeMap,
+    blur_sr: f32,
+    tol: f32,
+    max_steps: usize,
+    stop: ShockStop,
+) -> (CubeMap, usize) {
     let geo = CubeGeometry::new(map.n);
-    shock_filter(&map.blur(&geo, blur_sr), tol, max_steps)
+    shock_filter(&map.blur(&geo, blur_sr), tol, max_steps, stop)
 }
 
 /// Frame pairs grouped by their world-space rotation `Rd = R_{t+1} R_t^-1`.
@@ -252,8 +297,9 @@ mod tests {
         acc / n as f64
     }
 
-    #[test]
-    fn shock_filter_sharpens_a_blurred_step_back_to_a_step() {
+    /// A contrast-4 step edge on a 64-texel map (its normal, the map, the map's geometry)
+    /// and the same map blurred over 0.03 sr.
+    fn blurred_step() -> (Vec3, CubeMap, CubeGeometry, CubeMap) {
         let normal = Vec3::new(0.2, 1.0, 0.3).normalize();
         let step = Procedural::StepEdge {
             contrast: 4.0,
@@ -262,7 +308,13 @@ mod tests {
         .to_cubemap(64);
         let geo = CubeGeometry::new(64);
         let blurred = step.blur(&geo, 0.03);
-        let (sharp, steps) = shock_filter(&blurred, 0.01, 60);
+        (normal, step, geo, blurred)
+    }
+
+    #[test]
+    fn shock_filter_sharpens_a_blurred_step_back_to_a_step() {
+        let (normal, step, geo, blurred) = blurred_step();
+        let (sharp, steps) = shock_filter(&blurred, 0.01, 60, ShockStop::EveryTexel);
         let before = edge_error(&blurred, &step, &geo, normal);
         let after = edge_error(&sharp, &step, &geo, normal);
         assert!(
@@ -279,6 +331,51 @@ mod tests {
                 assert!((sharp.data[k].x - 1.0).abs() < 0.05);
             }
         }
+    }
+
+    /// The global test stops at the first step whose summed change is below `tol` of the
+    /// map's summed value (checked here step by step from outside the filter), long before
+    /// every texel settles, and the step is still restored.
+    #[test]
+    fn the_global_shock_stop_ends_at_the_first_step_below_the_tolerance() {
+        let (normal, step, geo, blurred) = blurred_step();
+        // One edge moves a small share of a map's texels, so the summed change is small
+        // from the first step: a tighter tolerance than the default makes several steps.
+        const TOL: f32 = 0.001;
+        let (sharp, steps) = shock_filter(&blurred, TOL, 200, ShockStop::Global);
+        let (_, every) = shock_filter(&blurred, TOL, 200, ShockStop::EveryTexel);
+        assert!(
+            steps >= 2 && steps < every,
+            "global {steps}, every texel {every}"
+        );
+        let relative_change = |a: &CubeMap, b: &CubeMap| -> f64 {
+            let moved: f64 = a
+                .data
+                .iter()
+                .zip(&b.data)
+                .map(|(x, y)| (*x - *y).abs().element_sum() as f64)
+                .sum();
+            moved
+                / b.data
+                    .iter()
+                    .map(|v| v.abs().element_sum() as f64)
+                    .sum::<f64>()
+        };
+        let mut e = blurred.clone();
+        for k in 1..=steps {
+            let (next, _) = shock_filter(&e, 0.0, 1, ShockStop::EveryTexel);
+            let change = relative_change(&next, &e);
+            if k < steps {
+                assert!(change >= TOL as f64, "step {k} changed {change}");
+            } else {
+                assert!(change < TOL as f64, "last step changed {change}");
+                assert_eq!(next.data, sharp.data);
+            }
+            e = next;
+        }
+        let before = edge_error(&blurred, &step, &geo, normal);
+        let after = edge_error(&sharp, &step, &geo, normal);
+        assert!(after < 0.5 * before, "edge error {before} -> {after}");
     }
 
     #[test]

@@ -79,6 +79,14 @@ pub struct Params {
     pub blur_sr: f32,
     /// Shock filter convergence: relative change per step (§4.1: 1%).
     pub shock_tol: f32,
+    /// Which change `shock_tol` bounds ([`edges::ShockStop`]): every texel's (default) or
+    /// the map's summed change (the 1D filter's test; 9-16 steps on the measured
+    /// lightings; measured and not kept, docs/measurements.md).
+    #[serde(default)]
+    pub shock_stop: edges::ShockStop,
+    /// At most this many shock-filter steps (30). With the default every-texel test this
+    /// cap is what stops the filter on every capture measured (that test needs 58-130
+    /// steps), so `E_s` is 30 steps of eq. 11; 8 and 100 steps were measured worse.
     pub shock_max_steps: usize,
     /// `tau_r` as a fraction of `max r` in the first iteration (§4.1: 0.1) ...
     pub tau_r_fraction: f32,
@@ -465,6 +473,7 @@ impl Default for Params {
             seed: 1,
             blur_sr: 0.01,
             shock_tol: 0.01,
+            shock_stop: edges::ShockStop::EveryTexel,
             shock_max_steps: 30,
             tau_r_fraction: 0.1,
             tau_r_decay: 0.9,
@@ -1595,6 +1604,7 @@ impl<'a> Solver<'a> {
             self.params.blur_sr,
             self.params.shock_tol,
             self.params.shock_max_steps,
+            self.params.shock_stop,
         )
     }
 
