@@ -24,9 +24,11 @@ pub fn luminance_map(map: &CubeMap) -> CubeMap {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum ShockStop {
-    /// The map's relative change in one step (summed over texels).
+    /// The map's relative change in one step (summed over texels), as the
+    /// initialisation's 1D filter tests it.
     Global,
-    /// Every texel's relative change in one step (older parameter files).
+    /// Every texel's relative change in one step: the default, and what parameter files
+    /// without the key get.
     #[default]
     EveryTexel,
 }
