@@ -935,16 +935,16 @@ impl LightingProblem {
             res = std::array::from_fn(|c| y[c].iter().zip(&pred[c]).map(|(a, b)| a - b).collect());
         }
         let half_p = 0.5 * p.exponent as f64;
-        let mut prior_scale = [0.0f64; 3];
+        let mut prior_weight = [0.0f64; 3];
         let mut eps2 = [0.0f64; 3];
         for c in 0..3 {
             let mean_e;
-            (mean_e, prior_scale[c]) = self::prior_scale(&e[c], p);
+            (mean_e, prior_weight[c]) = prior_scale(&e[c], p);
             eps2[c] = (0.01 * mean_e).powi(2);
         }
         let f_of = |c: usize, e: &[f32], res: &[f32]| -> f64 {
             let (data, prior) = self.data_and_prior(e, res, &w, z[c], p.exponent, eps2[c]);
-            data + prior * prior_scale[c]
+            data + prior * prior_weight[c]
         };
         // Data part of the Hessian's diagonal: 2 / z sum_i w_i (rho_i k_im)^2.
         let diffuse_diag: Option<[Vec<f64>; 3]> =
@@ -982,7 +982,7 @@ impl LightingProblem {
                         let mut out = [0.0f64; 4];
                         for (slot, &j) in self.neighbours[m].iter().enumerate() {
                             let d = (e[c][m] - e[c][j as usize]) as f64;
-                            out[slot] = prior_scale[c]
+                            out[slot] = prior_weight[c]
                                 * 0.5
                                 * half_p
                                 * (d * d + eps2[c]).powf(half_p - 1.0);
